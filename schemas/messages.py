@@ -113,11 +113,19 @@ class JointState(Message):
     mode: str = field_spec(Spec("enum", choices=ROBOT_MODES), "idle")
     trajectory_id: str = field_spec(_STR, "")
     trajectory_index: int = field_spec(_INT, -1)
+    # Extension: where the follower is on its trajectory (seconds of trajectory time) and how
+    # fast it walks it (trajectory seconds per second: 1 nominal, 0 at rest).
+    trajectory_time_s: float | None = field_spec(Spec("float", optional=True), None)
+    trajectory_rate: float | None = field_spec(Spec("float", optional=True), None)
 
     def check(self) -> None:
         _check_unit_quaternions("tcp_pose", self.tcp_pose)
         if self.trajectory_index < -1:
             raise SchemaError(f"trajectory_index: expected -1 or more, got {self.trajectory_index}")
+        if self.trajectory_time_s is not None and not self.trajectory_time_s >= 0.0:
+            raise SchemaError(f"trajectory_time_s: expected >= 0 s, got {self.trajectory_time_s}")
+        if self.trajectory_rate is not None and not self.trajectory_rate >= 0.0:
+            raise SchemaError(f"trajectory_rate: expected >= 0, got {self.trajectory_rate}")
 
 
 @dataclass(kw_only=True)
@@ -214,6 +222,9 @@ class PlanRequest(Message):
     tau: float | None = field_spec(Spec("float", optional=True), None)
     dt: float = field_spec(_FLOAT, 0.01)
     params: dict = field_spec(Spec("scalar_map"), factory=dict)
+    # Extension: joint velocity at the start (rad/s); absent = at rest. A plan that continues a
+    # moving arm (a splice) starts with it.
+    start_velocity: np.ndarray | None = field_spec(_f8(6, optional=True), None)
 
     def check(self) -> None:
         want_demo = CartesianPath if self.kind == "avoid" else JointTrajectory
@@ -263,10 +274,22 @@ class Command(Message):
         Spec("message", message_types=("JointTrajectory",), optional=True), None
     )
     reason: str = field_spec(_STR, "")
+    # Extension: execute ``trajectory`` as the continuation of the running trajectory
+    # ``splice_from`` once that one reaches ``splice_at_s`` (its trajectory time), keeping
+    # the arm's speed instead of starting from rest.
+    splice_from: str = field_spec(_STR, "")
+    splice_at_s: float | None = field_spec(Spec("float", optional=True), None)
 
     def check(self) -> None:
         if self.action == "execute" and self.trajectory is None:
             raise SchemaError("trajectory: action 'execute' needs a trajectory, got nil")
+        if (self.splice_at_s is None) != (self.splice_from == ""):
+            raise SchemaError(f"splice_from and splice_at_s go together, got {self.splice_from!r} and {self.splice_at_s}")
+        if self.splice_at_s is not None:
+            if self.action != "execute":
+                raise SchemaError(f"splice_at_s: only an execute can be spliced, got action {self.action!r}")
+            if not self.splice_at_s > 0.0:
+                raise SchemaError(f"splice_at_s: expected a trajectory time > 0 s, got {self.splice_at_s}")
 
 
 @dataclass(kw_only=True)

@@ -11,7 +11,11 @@ Safety rules as implemented:
   the follower accepts only validated trajectories.
 - Every rejected command stops a moving arm (a category-2 stop along the path, mode
   ``stopped``), and answers ``Ack(ok=False, error=<why>)``; a rejected command at rest moves
-  nothing.
+  nothing. A rejected splice pauses instead (same stop, but resumable): it continues a
+  trajectory that was itself validated and is usually refused only for coming too late.
+- A spliced ``execute`` (SCHEMAS.md, Changes 12) is validated against the running path's point
+  at the hand-over time instead of the measured joints, and its first step must carry on with
+  the running path's velocity there.
 - The trajectory belongs to ``command_source`` (default the monitor): ``execute`` and
   ``resume`` are refused while its liveliness token is absent, and an executing or paused
   trajectory is stopped the tick its token disappears.
@@ -31,7 +35,7 @@ import schemas
 from services.common import kinematics
 
 from .base import ArmReading, RobotArm
-from .follower import FollowerConfig, TrajectoryFollower
+from .follower import FollowerConfig, TrajectoryFollower, path_point
 from .validation import ValidationLimits, validate_trajectory
 
 log = logging.getLogger(__name__)
@@ -55,6 +59,10 @@ class BridgeConfig:
         Joint acceleration of the ramp back to speed on resume.
     ack_timeout_s : float
         How long a command waits for the control loop before it is answered with an error.
+    splice_velocity_tolerance_rad_s : float
+        Largest per-joint difference between a spliced trajectory's first-step velocity and the
+        running path's velocity at the hand-over point (0.1 rad/s: what one 10 ms trajectory
+        step changes at 10 rad/s^2).
     """
 
     command_source: str = "monitor"
@@ -63,11 +71,13 @@ class BridgeConfig:
     stop_decel_rad_s2: float = 5.0
     resume_accel_rad_s2: float = 2.0
     ack_timeout_s: float = 1.0
+    splice_velocity_tolerance_rad_s: float = 0.1
 
     def __post_init__(self):
         schemas.keys.alive("swerve", self.command_source)  # ValueError unless one key chunk
-        if not self.ack_timeout_s > 0.0:
-            raise ValueError(f"ack_timeout_s: expected > 0 s, got {self.ack_timeout_s}")
+        for name in ("ack_timeout_s", "splice_velocity_tolerance_rad_s"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
         self.validation_limits()  # the other fields are checked where they are used
         self.follower_config(0.008)
 
@@ -169,7 +179,9 @@ class BridgeController:
         try:
             self._apply(command)
         except ValueError as e:
-            if self.follower.moving:
+            if self.follower.moving and command.splice_at_s is not None:
+                self.follower.stop(f"rejected splice: {e}")
+            elif self.follower.moving:
                 self.follower.halt(f"rejected {command.action}: {e}")
             return schemas.Ack(ok=False, error=str(e))
         return schemas.Ack(ok=True)
@@ -183,8 +195,11 @@ class BridgeController:
             if mode == "freedrive":
                 raise ValueError("cannot execute in free-drive: send freedrive_off first")
             self._require_source(action)
-            trajectory = validate_trajectory(command.trajectory, self.model, self._reading.q_rad, self._limits)
-            self.follower.start(trajectory)
+            if command.splice_at_s is not None:
+                self._splice(command)
+            else:
+                trajectory = validate_trajectory(command.trajectory, self.model, self._reading.q_rad, self._limits)
+                self.follower.start(trajectory)
         elif action == "stop":
             self.follower.stop(command.reason or "stop command")
         elif action == "resume":
@@ -201,6 +216,26 @@ class BridgeController:
             self.follower.set_freedrive(False)
         else:
             raise ValueError(f"unknown action {action!r}; expected one of {', '.join(schemas.COMMAND_ACTIONS)}")
+
+    def _splice(self, command: schemas.Command) -> None:
+        running = self.follower.trajectory_id
+        if running != command.splice_from:
+            raise ValueError(f"cannot splice onto {command.splice_from!r}: the arm follows {running!r} in mode {self.follower.mode}")
+        self.follower.check_splice_point(command.splice_at_s)
+        times, positions = self.follower.trajectory_arrays
+        q_at, velocity_at = path_point(times, positions, command.splice_at_s)
+        trajectory = validate_trajectory(command.trajectory, self.model, q_at, self._limits)
+        new_times, new_positions = trajectory.times_s, trajectory.positions_rad
+        if len(new_times) > 1:
+            first_velocity = (new_positions[1] - new_positions[0]) / new_times[1]
+            jump = np.abs(first_velocity - velocity_at)
+            j = int(np.argmax(jump))
+            if jump[j] > self.config.splice_velocity_tolerance_rad_s:
+                raise ValueError(
+                    f"trajectory {trajectory.id!r}: its first step moves {self.model.joint_names[j]} at "
+                    f"{first_velocity[j]:.3f} rad/s, the running path at {command.splice_at_s:.3f} s at "
+                    f"{velocity_at[j]:.3f} rad/s (tolerance {self.config.splice_velocity_tolerance_rad_s} rad/s)")
+        self.follower.splice(trajectory, command.splice_at_s)
 
     def _require_source(self, action: str) -> None:
         source = self.config.command_source
@@ -251,4 +286,6 @@ class BridgeController:
             mode=self.follower.mode,
             trajectory_id=self.follower.trajectory_id,
             trajectory_index=self.follower.trajectory_index,
+            trajectory_time_s=self.follower.trajectory_time_s,
+            trajectory_rate=self.follower.rate if self.follower.trajectory_id else None,
         )

@@ -81,6 +81,8 @@ MESSAGES: dict[str, list[tuple[str, Any, Any]]] = {
         ("mode", ("enum", ROBOT_MODES), "idle"),
         ("trajectory_id", "str", ""),
         ("trajectory_index", "int", -1),
+        ("trajectory_time_s", ("float?",), None),
+        ("trajectory_rate", ("float?",), None),
     ],
     "DepthFrame": [
         ("frame_id", "str", ""),
@@ -134,6 +136,7 @@ MESSAGES: dict[str, list[tuple[str, Any, Any]]] = {
         ("tau", ("float?",), None),
         ("dt", "float", 0.01),
         ("params", "map", {}),
+        ("start_velocity", _arr("<f8", 6, optional=True), None),
     ],
     "PlanResponse": [
         ("frame_id", "str", "base_link"),
@@ -150,6 +153,8 @@ MESSAGES: dict[str, list[tuple[str, Any, Any]]] = {
         ("action", ("enum", ("execute", "stop", "resume", "freedrive_on", "freedrive_off")), REQUIRED),
         ("trajectory", _msg("JointTrajectory", optional=True), None),
         ("reason", "str", ""),
+        ("splice_from", "str", ""),
+        ("splice_at_s", ("float?",), None),
     ],
     "Ack": [
         ("frame_id", "str", ""),

@@ -256,3 +256,75 @@ def test_connection_is_retried_then_fails_naming_the_host():
 def test_missing_ur_rtde_says_how_to_install_it():
     with pytest.raises(ImportError, match=r"pip install 'swerve\[real\]'"):
         import_ur_rtde()
+
+
+def spliced(cell, trajectory, at_s, bend=np.array([0.0, 0.3, -0.3, 0.0, 0.0, 0.0]), trajectory_id="avoid"):
+    """An execute that leaves `trajectory` at `at_s` with its velocity there and bends away."""
+    times = np.asarray(trajectory.times)
+    q_at = np.array([np.interp(at_s, times, trajectory.positions[:, j]) for j in range(6)])
+    k = int(np.searchsorted(times, at_s, side="right") - 1)
+    velocity = (trajectory.positions[k + 1] - trajectory.positions[k]) / (times[k + 1] - times[k])
+    t = np.arange(0.0, 1.0 + 1e-9, 0.01)
+    u = t / 1.0
+    positions = q_at + t[:, None] * velocity * (1 - u[:, None]) ** 2 + (3 * u**2 - 2 * u**3)[:, None] * bend * 0.5
+    return schemas.Command(action="execute", trajectory=schemas.JointTrajectory(id=trajectory_id, times=t, positions=positions),
+                           splice_from=trajectory.id, splice_at_s=at_s)
+
+
+def test_a_splice_during_the_stop_hands_over_without_a_velocity_jump():
+    cell = Cell()
+    trajectory = ramp()
+    cell.tick(execute(trajectory))
+    cell.run(100)
+    assert cell.tick(command("stop")).ok
+    state = cell.states[-1]
+    assert state.mode == "paused" and 0.0 < state.trajectory_rate < 1.0
+    at_s = state.trajectory_time_s + 0.04
+    ack = cell.tick(spliced(cell, trajectory, at_s))
+    assert ack.ok, ack.error
+    assert cell.states[-1].trajectory_id == "ramp" and cell.states[-1].mode == "paused"
+    done = cell.run_until(lambda s: s.trajectory_id == "avoid")
+    assert done.mode == "executing"
+    cell.run_until(lambda s: s.mode == "idle")
+    final = cell.run(1)
+    command_sent = spliced(cell, trajectory, at_s)
+    np.testing.assert_allclose(final.position, command_sent.trajectory.positions[-1], atol=1e-9)
+    v = np.diff(cell.positions()[100:], axis=0) / 0.008
+    # Never faster changes than the stop limit plus the two paths' own accelerations.
+    assert np.abs(np.diff(v, axis=0)).max() / 0.008 <= CONFIG.stop_decel_rad_s2 + 6 * 0.5 + 6 * np.abs(DELTA).max() / 4 + 1e-6
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda c: setattr(c, "splice_from", "other"), "cannot splice onto 'other'"),
+    (lambda c: c.trajectory.positions.__setitem__(slice(None), c.trajectory.positions + 0.05), "must start where the arm is"),
+    (lambda c: c.trajectory.positions.__setitem__(slice(1, None), c.trajectory.positions[1:] + 0.01), "its first step moves"),
+    (lambda c: setattr(c, "splice_at_s", 0.1), "the arm is at"),
+])
+def test_a_refused_splice_pauses_the_arm_resumably(mutate, message):
+    cell = Cell()
+    trajectory = ramp()
+    cell.tick(execute(trajectory))
+    cell.run(100)
+    command_sent = spliced(cell, trajectory, cell.states[-1].trajectory_time_s + 0.1)
+    mutate(command_sent)
+    ack = cell.tick(command_sent)
+    assert not ack.ok and message in ack.error
+    assert cell.states[-1].mode == "paused" and cell.states[-1].trajectory_id == "ramp"
+    cell.run_until(lambda s: np.all(s.velocity == 0.0), max_ticks=200)
+    assert cell.tick(command("resume")).ok
+    cell.run_until(lambda s: s.mode == "idle")
+    np.testing.assert_allclose(cell.run(1).position, trajectory.positions[-1], atol=1e-9)
+
+
+def test_a_splice_at_rest_is_refused_and_moves_nothing():
+    cell = Cell()
+    trajectory = ramp()
+    cell.tick(execute(trajectory))
+    cell.run(60)
+    cell.tick(command("stop"))
+    rest = cell.run_until(lambda s: np.all(s.velocity == 0.0), max_ticks=200)
+    ack = cell.tick(spliced(cell, trajectory, rest.trajectory_time_s + 0.05))
+    assert not ack.ok and "at rest" in ack.error
+    held = cell.run(20)
+    np.testing.assert_array_equal(held.position, rest.position)
+    assert held.mode == "paused"

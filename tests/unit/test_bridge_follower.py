@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.bridge.follower import FollowerConfig, TrajectoryFollower
+from services.bridge.follower import FollowerConfig, TrajectoryFollower, coast, path_point
 from services.bridge.validation import ValidatedTrajectory
 
 DATA_DIR = Path(os.environ.get("SWERVE_DATA_DIR", Path(__file__).resolve().parents[2] / ".." / "shared" / "data"))
@@ -163,3 +163,76 @@ def test_single_point_trajectory_finishes_at_once():
     follower.start(ValidatedTrajectory(id="hold", times_s=np.array([0.0]), positions_rad=START[None, :]))
     np.testing.assert_allclose(follower.step(), START)
     assert follower.mode == "idle" and follower.trajectory_index == 0
+
+
+def continuation(trajectory, at_s, bend_rad_s2=np.array([0.0, 0.4, 0.0, 0.0, -0.4, 0.0]), duration_s=2.0,
+                 sample_s=0.01, trajectory_id="bent"):
+    """A trajectory leaving `trajectory` at `at_s` with its velocity there, then bending away."""
+    q_at, velocity_at = path_point(trajectory.times_s, trajectory.positions_rad, at_s)
+    times = np.arange(0.0, duration_s + 1e-9, sample_s)
+    positions = q_at + times[:, None] * velocity_at + 0.5 * times[:, None] ** 2 * bend_rad_s2
+    return ValidatedTrajectory(id=trajectory_id, times_s=times, positions_rad=positions)
+
+
+def test_coast_predicts_the_follower_exactly():
+    follower = TrajectoryFollower(CONFIG)
+    trajectory = line()
+    follower.start(trajectory)
+    run(follower, 40)
+    follower.stop()
+    s, rate = follower.trajectory_time_s, follower.rate
+    predicted = [coast(trajectory.times_s, trajectory.positions_rad, s, rate, 0.0, CONFIG, k * DT) for k in (1, 5, 20)]
+    actual = []
+    for k in (1, 4, 15):
+        run(follower, k)
+        actual.append((follower.trajectory_time_s, follower.rate))
+    np.testing.assert_allclose(predicted, actual, atol=1e-12)
+    rest_s, rest_rate = coast(trajectory.times_s, trajectory.positions_rad, s, rate, 0.0, CONFIG, float("inf"))
+    run(follower, 200)
+    assert rest_rate == 0.0 and follower.rate == 0.0
+    assert rest_s == pytest.approx(follower.trajectory_time_s, abs=1e-12)
+
+
+@pytest.mark.parametrize("pause_first", [False, True])
+def test_splice_hands_over_with_continuous_velocity_and_ramps_to_speed(pause_first):
+    follower = TrajectoryFollower(CONFIG)
+    trajectory = line()
+    follower.start(trajectory)
+    before = run(follower, 50)
+    if pause_first:
+        follower.stop("obstacle ahead")  # the monitor stops first, then splices while decelerating
+    at_s = follower.trajectory_time_s + 0.03
+    bent = continuation(trajectory, at_s)
+    follower.splice(bent, at_s)
+    assert follower.splice_pending and follower.trajectory_id == "line"
+    after = run(follower, 150)
+    assert follower.trajectory_id == "bent" and not follower.splice_pending
+    assert follower.mode == "executing" and follower.rate == pytest.approx(1.0)
+    v = velocities(np.vstack([before, after]))
+    # No joint changes speed faster than the stop and resume limits (plus the bend itself).
+    worst = np.abs(np.diff(v, axis=0)).max(axis=0) / DT
+    assert np.all(worst <= CONFIG.stop_decel_rad_s2 + 0.41)
+    # After the hand-over the setpoints lie on the new trajectory, never on the old one.
+    q_end = path_point(bent.times_s, bent.positions_rad, follower.trajectory_time_s)[0]
+    np.testing.assert_allclose(after[-1], q_end, atol=1e-12)
+    old_q = path_point(trajectory.times_s, trajectory.positions_rad, at_s + follower.trajectory_time_s)[0]
+    assert np.abs(after[-1] - old_q).max() > 0.1
+
+
+def test_splice_is_refused_when_passed_or_out_of_reach_and_cancelled_by_stop():
+    follower = TrajectoryFollower(CONFIG)
+    trajectory = line()
+    follower.start(trajectory)
+    run(follower, 50)
+    s = follower.trajectory_time_s
+    with pytest.raises(ValueError, match="the arm is at"):
+        follower.splice(continuation(trajectory, s - 0.01), s - 0.01)
+    follower.stop()
+    rest_s, _ = coast(trajectory.times_s, trajectory.positions_rad, s, follower.rate, 0.0, CONFIG, float("inf"))
+    with pytest.raises(ValueError, match="comes to rest at"):
+        follower.splice(continuation(trajectory, rest_s + 0.01), rest_s + 0.01)
+    follower.resume()
+    follower.splice(continuation(trajectory, s + 0.2), s + 0.2)
+    follower.stop("a new obstacle")  # the latest command wins: no hand-over, the arm holds
+    run(follower, 300)
+    assert follower.trajectory_id == "line" and follower.mode == "paused" and follower.rate == 0.0
