@@ -11,9 +11,13 @@ Decisions (ARCHITECTURE.md §4, issue 7):
   perception, planner or the robot bridge → stop (``stale_input``). Monitoring resumes when
   the inputs are back; the arm resumes on its own only in mode ``avoid``.
 - ``avoid``: the tool or gripper will collide within ``trigger_distance_m`` of path travel →
-  stop, then, at rest, replan the rest of the path from the measured pose, re-check the answer
-  against the newest obstacles and execute it (``avoiding``); obstacles that keep moving
-  trigger further replans. Another link will collide → stop and wait; resume once the rest of
+  stop at once and, while the arm decelerates along its path, ask for an avoiding plan that
+  leaves the path ``splice_lead_s`` ahead on the predicted stop (with the path's velocity
+  there), re-check it against the newest obstacles and splice it in (the bridge hands over
+  when the arm gets there, SCHEMAS.md Changes 12). When that cannot work (the arm is nearly at
+  rest, the collision comes before the hand-over point, the plan fails or comes too late) it
+  replans at rest from the measured pose instead. Either way the answer is re-checked and
+  executed (``avoiding``); obstacles that keep moving trigger further replans. Another link will collide → stop and wait; resume once the rest of
   the path has been clear for ``clear_frames_to_resume`` frames. The goal covered →
   ``target_blocked``, wait, resume when uncovered.
 - ``safe_stop``: ``motion_detected`` → stop; resume only on a ``resume`` command.
@@ -34,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import schemas
+from services.bridge.follower import FollowerConfig, coast, path_point
 from services.common import kinematics
 
 from . import checks
@@ -84,6 +89,12 @@ class MonitorConfig:
         After a failed plan, wait this long (or for new obstacles) before asking again.
     rest_speed_rad_s : float
         Joint speeds below this count as at rest (plans start from a resting arm).
+    splice_lead_s : float or None
+        How far ahead on the predicted stop an avoiding plan leaves the running path, s: the
+        time the plan, its re-check and the command may take (None: always plan at rest).
+    splice_min_rate : float
+        Splice only if the arm will still move at least this share of the path's speed there;
+        slower, it is nearly at rest and the plan starts from rest.
     """
 
     trigger_distance_m: float = 0.25
@@ -96,6 +107,8 @@ class MonitorConfig:
     progress_window: int = 200
     replan_retry_s: float = 0.2
     rest_speed_rad_s: float = 1e-3
+    splice_lead_s: float | None = 0.06
+    splice_min_rate: float = 0.2
 
     def __post_init__(self):
         for name in ("trigger_distance_m", "perception_max_age_ms", "state_max_age_ms", "replan_retry_s"):
@@ -104,8 +117,12 @@ class MonitorConfig:
         for name in ("debounce_frames", "clear_frames_to_resume", "progress_window"):
             if getattr(self, name) < 1:
                 raise ValueError(f"monitor.{name}: expected >= 1, got {getattr(self, name)}")
-        if self.horizon_s is not None and not self.horizon_s > 0.0:
-            raise ValueError(f"monitor.horizon_s: expected > 0 s or null, got {self.horizon_s}")
+        for name in ("horizon_s", "splice_lead_s"):
+            value = getattr(self, name)
+            if value is not None and not value > 0.0:
+                raise ValueError(f"monitor.{name}: expected > 0 s or null, got {value}")
+        if not 0.0 < self.splice_min_rate <= 1.0:
+            raise ValueError(f"monitor.splice_min_rate: expected a share in (0, 1], got {self.splice_min_rate}")
 
 
 @dataclass
@@ -146,10 +163,21 @@ class Run:
 
 
 @dataclass
+class Splice:
+    """An avoiding plan asked for (then sent) as the continuation of the running trajectory."""
+
+    trajectory: schemas.JointTrajectory  # the running trajectory it leaves
+    tcp_poses: np.ndarray                # (N, 7) its TCP poses
+    index: int                           # the run's progress when it was asked for
+    at_s: float                          # trajectory time of the hand-over
+
+
+@dataclass
 class Stats:
     """Counters the demo and the benchmark report."""
 
     replans: int = 0
+    splices: int = 0  # replans spliced into the moving arm (the rest started at rest)
     failed_plans: int = 0
     stops: int = 0
     resumes: int = 0
@@ -162,8 +190,12 @@ class Stats:
 class Executive:
     """The monitor's state machine (see the module docstring)."""
 
-    def __init__(self, config: MonitorConfig, robot_model, collision_model):
+    def __init__(self, config: MonitorConfig, robot_model, collision_model,
+                 follower: FollowerConfig = FollowerConfig()):
+        """``follower``: the bridge's stop and resume limits (its config's ``bridge`` section),
+        used to predict where a stopping arm will be."""
         self.config = config
+        self.follower = follower
         self.model = robot_model
         self.collision_model = collision_model
         self.state = "idle"
@@ -178,6 +210,7 @@ class Executive:
         self._next_plan_ns = 0
         self._trajectory_ids = itertools.count(1)
         self._last_obstacles_stamp = -1
+        self._splice: Splice | None = None
 
     # ----------------------------------------------------------------------------- requests
 
@@ -246,6 +279,7 @@ class Executive:
             return []
         if self._awaiting in ("execute", "resume") and js.mode in ("executing",) and js.trajectory_id == run.trajectory.id:
             self._awaiting = ""
+            self._splice = None  # handed over
         if self._finished(run, js):
             self._log_event(inputs.now_ns, "trajectory finished")
             self.state = "idle"
@@ -324,6 +358,13 @@ class Executive:
             elif collision.is_tool:
                 self.state = "stopping"
                 self._log_event(inputs.now_ns, f"tool collision ahead ({collision.link}, obstacle {collision.obstacle_id}, {collision.distance_along_path_m:.3f} m): replan")
+                stop = self._stop(f"collision ahead: {collision.link}")
+                query = self._splice_query(inputs.now_ns, run, js, obstacles, collision)
+                if query is None:
+                    return [stop]
+                self.state = "replanning"
+                self._awaiting = "plan"
+                return [stop, query]
             else:
                 self.state = "waiting"
                 self._log_event(inputs.now_ns, f"{collision.link} collision ahead (obstacle {collision.obstacle_id}): stop and wait")
@@ -372,28 +413,36 @@ class Executive:
             self._awaiting = ""
             why = "no answer" if ack is None else ack.error
             self._log_event(now_ns, f"bridge refused {command.action}: {why}")
-            if self.run is not None and command.action in ("execute", "resume"):
+            if command.splice_at_s is not None:
+                # The bridge paused on the running trajectory: plan again once at rest.
+                self._restore_spliced_run()
+                self.state = "stopping"
+            elif self.run is not None and command.action in ("execute", "resume"):
                 # An avoidance the bridge refused is planned again; anything else waits.
                 self.state = "replanning" if self.state == "avoiding" else "waiting"
                 self._next_plan_ns = now_ns + int(self.config.replan_retry_s * 1e9)
 
     def on_plan(self, response: schemas.PlanResponse | None, obstacles: schemas.ObstacleSet | None, js, now_ns: int) -> list:
-        """The planner's answer (None: no answer in time): re-check it, then execute it."""
+        """The planner's answer (None: no answer in time): re-check it, then execute it (spliced
+        into the moving arm when it was asked for as a continuation)."""
         self._awaiting = ""
+        splice, self._splice = self._splice, None
         run = self.run
         if run is None or self.state != "replanning":
             return []
+        # A continuation that cannot be used leaves the arm decelerating: plan again from rest.
+        fallback = "stopping" if splice is not None else "replanning"
         if response is None or response.status != "ok":
             self.stats.failed_plans += 1
             why = "no answer" if response is None else f"{response.status}: {response.message}"
             self._log_event(now_ns, f"plan failed ({why})")
             self._next_plan_ns = now_ns + int(self.config.replan_retry_s * 1e9)
-            if response is not None and response.status == "goal_in_obstacle":
-                self.state = "target_blocked"
+            goal_blocked = response is not None and response.status == "goal_in_obstacle"
+            self.state = "target_blocked" if goal_blocked else fallback
             return []
         trajectory = dataclasses.replace(response.trajectory, id=f"{run.trajectory.id.split('~')[0]}~avoid{run.replans + 1}")
         # Bug 8 of the original: the avoiding motion ran without a re-check. Check it against
-        # the newest obstacles, from the measured start, before it moves anything.
+        # the newest obstacles, from its start, before it moves anything.
         recheck = checks.first_collision_ahead(
             self.collision_model, trajectory, 0, obstacles.obstacles if obstacles else [],
             margin_m=self.config.clearance_margin_m, horizon_s=None,
@@ -402,6 +451,11 @@ class Executive:
             self.stats.failed_plans += 1
             self._log_event(now_ns, f"plan rejected by the re-check ({recheck.link} hits obstacle {recheck.obstacle_id} at point {recheck.index})")
             self._next_plan_ns = now_ns + int(self.config.replan_retry_s * 1e9)
+            self.state = fallback
+            return []
+        if splice is not None and not self._can_still_splice(splice, js):
+            self._log_event(now_ns, f"plan came too late to splice at {splice.at_s:.3f} s: plan again from rest")
+            self.state = fallback
             return []
         run.trajectory = trajectory
         run.tcp_poses = response.path.poses
@@ -413,8 +467,15 @@ class Executive:
         self._hits_in_a_row = self._clear_in_a_row = 0
         if not self.stats.first_avoid_sent_ns:
             self.stats.first_avoid_sent_ns = time.time_ns()
-        self._log_event(now_ns, f"executing avoidance {trajectory.id} ({len(trajectory.times)} points, clearance {response.min_clearance_m})")
-        return [BridgeCommand(schemas.Command(action="execute", trajectory=trajectory, reason="monitor: avoidance"))]
+        if splice is None:
+            self._log_event(now_ns, f"executing avoidance {trajectory.id} ({len(trajectory.times)} points, clearance {response.min_clearance_m})")
+            return [BridgeCommand(schemas.Command(action="execute", trajectory=trajectory, reason="monitor: avoidance"))]
+        self._splice = splice  # until the bridge hands over (or refuses)
+        self.stats.splices += 1
+        self._log_event(now_ns, f"splicing avoidance {trajectory.id} at {splice.at_s:.3f} s of {splice.trajectory.id} "
+                                f"({len(trajectory.times)} points, clearance {response.min_clearance_m})")
+        return [BridgeCommand(schemas.Command(action="execute", trajectory=trajectory, reason="monitor: avoidance",
+                                              splice_from=splice.trajectory.id, splice_at_s=splice.at_s))]
 
     # ----------------------------------------------------------------------------- helpers
 
@@ -430,6 +491,51 @@ class Executive:
             start=np.asarray(js.position, dtype=float), start_pose=np.asarray(js.tcp_pose, dtype=float),
             goal=poses[-1], obstacles=list(obstacles.obstacles),
         )
+
+    def _splice_query(self, now_ns: int, run: Run, js: schemas.JointState, obstacles: schemas.ObstacleSet,
+                      collision: checks.PathCollision) -> PlanQuery | None:
+        """A plan request for the continuation of the moving arm, or None when the arm must
+        come to rest first (see the module docstring)."""
+        cfg = self.config
+        if (cfg.splice_lead_s is None or js.mode != "executing" or js.trajectory_id != run.trajectory.id
+                or js.trajectory_time_s is None or js.trajectory_rate is None):
+            return None
+        times = np.asarray(run.trajectory.times, dtype=float)
+        positions = np.asarray(run.trajectory.positions, dtype=float)
+        # The arm keeps going until the stop reaches the bridge (about now), then decelerates;
+        # the state's trajectory time is that of the setpoint sent one period after its stamp.
+        since_state_s = max(0.0, (now_ns - js.stamp_ns) * 1e-9 - self.follower.control_period_s)
+        s_now, rate_now = coast(times, positions, js.trajectory_time_s, js.trajectory_rate, 1.0, self.follower, since_state_s)
+        at_s, rate_at = coast(times, positions, s_now, rate_now, 0.0, self.follower, cfg.splice_lead_s)
+        k = int(np.searchsorted(times, at_s, side="right"))  # first point after the hand-over
+        if rate_at < cfg.splice_min_rate or k >= len(times) - 2 or at_s >= times[collision.index]:
+            return None
+        q_at, velocity_at = path_point(times, positions, at_s)
+        pose_at = kinematics.tcp_poses(self.model, q_at)
+        rest_times = times[k:] - at_s
+        keep = rest_times > 1e-6  # a point at the hand-over itself is the new start
+        demo = schemas.CartesianPath(times=np.concatenate([[0.0], rest_times[keep]]),
+                                     poses=np.vstack([pose_at, np.asarray(run.tcp_poses[k:])[keep]]))
+        self._splice = Splice(trajectory=run.trajectory, tcp_poses=run.tcp_poses, index=run.index, at_s=float(at_s))
+        return PlanQuery(schemas.PlanRequest(
+            kind="avoid", demo=demo, start=q_at, start_pose=pose_at, start_velocity=velocity_at,
+            goal=demo.poses[-1], obstacles=list(obstacles.obstacles),
+        ))
+
+    def _can_still_splice(self, splice: Splice, js: schemas.JointState | None) -> bool:
+        """The arm is still on the spliced-from trajectory, moving, short of the hand-over."""
+        return (js is not None and js.trajectory_id == splice.trajectory.id and js.mode in ("executing", "paused")
+                and js.trajectory_time_s is not None and js.trajectory_time_s < splice.at_s
+                and bool(js.trajectory_rate))
+
+    def _restore_spliced_run(self) -> None:
+        """Back to the trajectory the arm is still on (a splice not handed over)."""
+        splice, self._splice = self._splice, None
+        if splice is not None and self.run is not None and self.run.trajectory is not splice.trajectory:
+            self.run.trajectory, self.run.tcp_poses, self.run.index = splice.trajectory, splice.tcp_poses, splice.index
+            self.run.replans -= 1
+            self.stats.replans -= 1
+            self.stats.splices -= 1
 
     def _progress(self, run: Run, js: schemas.JointState) -> int:
         if js.trajectory_id == run.trajectory.id and js.trajectory_index >= 0:
@@ -451,9 +557,9 @@ class Executive:
             roles = {"robot": REQUIRED_ROLES["robot"]}
         return [role for role, names in roles.items() if not any(n in alive for n in names)]
 
-    @staticmethod
-    def _moving(js: schemas.JointState) -> bool:
-        return js.mode == "executing"
+    def _moving(self, js: schemas.JointState) -> bool:
+        """Executing, or about to: a paused arm with a splice pending starts at the hand-over."""
+        return js.mode == "executing" or (self._splice is not None and self._awaiting == "execute")
 
     def _at_rest(self, js: schemas.JointState) -> bool:
         """Stopped and no longer decelerating (the bridge reports paused at once)."""
@@ -461,6 +567,8 @@ class Executive:
 
     def _stop(self, reason: str) -> BridgeCommand:
         self.stats.stops += 1
+        if self._splice is not None and self._awaiting in ("", "execute"):
+            self._restore_spliced_run()  # the stop cancels a splice the bridge has not handed over
         self._awaiting = "stop"
         if not self.stats.first_stop_sent_ns:
             self.stats.first_stop_sent_ns = time.time_ns()

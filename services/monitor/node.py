@@ -22,6 +22,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import schemas
 from schemas import keys
+from services.bridge.controller import BridgeConfig
+from services.bridge.follower import FollowerConfig
 from services.common.bus import Bus, BusError, ack_error
 from services.common.config import from_dict
 from services.common.inbox import Inbox
@@ -42,10 +44,13 @@ class MonitorNode:
     """Owns the executive and its loop thread."""
 
     def __init__(self, bus: Bus, config: MonitorConfig, robot: RobotConfig, link_padding_m: float,
-                 command_timeout_s: float = 0.5, plan_timeout_s: float = 2.0, tick_s: float = 0.02):
+                 bridge: BridgeConfig = BridgeConfig(), command_timeout_s: float = 0.5, plan_timeout_s: float = 2.0,
+                 tick_s: float = 0.02):
         self.bus = bus
         model = load_robot(robot)
-        self.executive = Executive(config, model, RobotCollisionModel(model, padding_m=link_padding_m))
+        # The bridge's stop limits (same config section) predict where a stopping arm will be.
+        follower = bridge.follower_config(FollowerConfig().control_period_s)
+        self.executive = Executive(config, model, RobotCollisionModel(model, padding_m=link_padding_m), follower)
         self.command_timeout_s = command_timeout_s
         self.plan_timeout_s = plan_timeout_s
         self.tick_s = tick_s
@@ -142,7 +147,8 @@ def run(bus: Bus, args, stop: threading.Event) -> None:
     settings = args.settings
     config = from_dict(MonitorConfig, settings.get("monitor", {}), f"{args.config or 'config'}: monitor")
     robot = from_dict(RobotConfig, settings.get("robot", {}), f"{args.config or 'config'}: robot")
-    node = MonitorNode(bus, config, robot, link_padding_m=float(settings.get("link_padding_m", 0.0)))
+    bridge = from_dict(BridgeConfig, settings.get("bridge", {}), f"{args.config or 'config'}: bridge")
+    node = MonitorNode(bus, config, robot, link_padding_m=float(settings.get("link_padding_m", 0.0)), bridge=bridge)
     node.run(stop)
 
 

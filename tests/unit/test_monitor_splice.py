@@ -1,0 +1,193 @@
+"""The monitor reacting while the arm still moves: stop, plan a continuation, splice it in.
+
+The executive runs against the real bridge controller (follower, validation) over the fake UR,
+on one simulated clock, with the real demo trajectory; the planner is a stand-in that answers
+with the rest of the running path from the requested start (the obstacle is moved away before
+the answer, so the answer passes the re-check). No Zenoh.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import schemas
+from services.bridge.base import SimulatedClock
+from services.bridge.controller import BridgeConfig, BridgeController
+from services.bridge.fakes import FakeUrRobot
+from services.bridge.ur_rtde_bridge import UrRtdeArm, UrRtdeConfig
+from services.common import kinematics
+from services.common.link_geometry import RobotCollisionModel
+from services.common.robot_model import load_robot
+from services.monitor.executive import BridgeCommand, Executive, Inputs, MonitorConfig, PlanQuery
+from services.monitor.scenarios import Box, load_demo_trajectory
+
+ALIVE = {"sim", "perception", "planner"}
+PERIOD_NS = 8_000_000
+FRAME_TICKS = 4  # one obstacle frame every 4 control ticks (31 Hz)
+BRIDGE = BridgeConfig()
+
+
+@pytest.fixture(scope="module")
+def world():
+    model = load_robot()
+    demo = load_demo_trajectory()
+    return model, RobotCollisionModel(model), demo, kinematics.tcp_poses(model, demo.positions)
+
+
+class BridgeCell:
+    """The executive in front of a real bridge controller; the clock advances by ticks."""
+
+    def __init__(self, world, **config):
+        self.model, collision_model, self.demo, self.tcp = world
+        self.clock = SimulatedClock(float("inf"), start_ns=10**18)
+        robot = FakeUrRobot(self.clock, initial_q_rad=self.demo.positions[0])
+        arm = UrRtdeArm(UrRtdeConfig(host="fake-ur", retry_delay_s=0.0), modules=(robot.rtde_control, robot.rtde_receive),
+                        sleep=lambda s: None)
+        arm.connect()
+        self.bridge = BridgeController(arm, self.model, BRIDGE, source_alive=lambda s: True)
+        self.ex = Executive(MonitorConfig(**config), self.model, collision_model,
+                            BRIDGE.follower_config(arm.control_period_s))
+        self.states: list[schemas.JointState] = []
+        self.sent: list[schemas.Command] = []
+        self.plan_requests: list[schemas.PlanRequest] = []
+        self.obstacles: list[schemas.Obstacle] = []
+        self.frame_seq = 0
+        self.tick()
+        ack, actions = self.ex.start(schemas.ExecuteRequest(trajectory=self.demo), self.states[-1], self.clock.now_ns())
+        assert ack.ok, ack.error
+        self.carry_out(actions)
+
+    def tick(self, commands=()):
+        acks, state = self.bridge.tick(list(commands), stamp_ns=self.clock.now_ns())
+        self.states.append(state)
+        self.clock.sleep_until_ns(self.clock.now_ns() + PERIOD_NS)
+        return acks
+
+    def carry_out(self, actions) -> None:
+        for action in actions:
+            if isinstance(action, BridgeCommand):
+                self.sent.append(action.command)
+                (ack,) = self.tick([action.command])
+                self.ex.on_command_ack(action.command, ack, self.clock.now_ns())
+            elif isinstance(action, PlanQuery):
+                self.plan_requests.append(action.request)
+
+    def frame(self) -> None:
+        """A few control ticks, then one obstacle frame into the executive."""
+        for _ in range(FRAME_TICKS):
+            self.tick()
+        self.frame_seq += 1
+        now = self.clock.now_ns()
+        obstacle_set = schemas.ObstacleSet(seq=self.frame_seq, source_stamp_ns=now - 20_000_000, obstacles=self.obstacles)
+        actions, self.status = self.ex.step(Inputs(now, self.states[-1], obstacle_set, True, set(ALIVE)))
+        self.carry_out(actions)
+
+    def answer(self, request: schemas.PlanRequest, start_at_rest: bool = False) -> None:
+        """The stand-in planner: the running path onward from the requested start, on the
+        request's own timing (its demo is that path's TCP from the first point after it)."""
+        k = int(np.argmin(np.linalg.norm(self.tcp[:, :3] - request.demo.poses[1, :3], axis=1)))
+        q = np.vstack([request.start, np.asarray(self.demo.positions)[k:]])
+        t = np.asarray(request.demo.times, dtype=float)
+        if start_at_rest:
+            t = np.concatenate([[0.0], 0.5 + t[1:]])  # a slow first step: not the arm's speed
+        response = schemas.PlanResponse(status="ok", path=schemas.CartesianPath(times=t, poses=kinematics.tcp_poses(self.model, q)),
+                                        trajectory=schemas.JointTrajectory(times=t, positions=q), min_clearance_m=0.05)
+        self.carry_out(self.ex.on_plan(response, schemas.ObstacleSet(obstacles=self.obstacles), self.states[-1],
+                                       self.clock.now_ns()))
+
+    def run_until_triggered(self, max_frames=400) -> int:
+        for _ in range(max_frames):
+            self.frame()
+            if any(c.action == "stop" for c in self.sent):
+                return len(self.states) - 1
+        raise AssertionError(f"no stop; events {self.ex.stats.events}")
+
+
+def place_box_ahead(cell: BridgeCell, fraction=0.45) -> None:
+    index = int(len(cell.demo.times) * fraction)
+    cell.obstacles = [Box(7, np.full(3, 0.1), cell.tcp[index, :3]).as_obstacle()]
+
+
+def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_to_rest(world):
+    cell = BridgeCell(world)
+    place_box_ahead(cell)
+    trigger = cell.run_until_triggered()
+    assert cell.ex.state == "replanning" and [c.action for c in cell.sent] == ["execute", "stop"]
+    (request,) = cell.plan_requests
+    at_trigger = cell.states[trigger]
+    assert at_trigger.mode == "paused" and 0.0 < at_trigger.trajectory_rate < 1.0
+    # The continuation starts on the running path, ahead of the arm, with the path's velocity.
+    times, positions = np.asarray(cell.demo.times), np.asarray(cell.demo.positions)
+    splice_at_s = cell.ex._splice.at_s
+    assert splice_at_s > at_trigger.trajectory_time_s
+    k = int(np.searchsorted(times, splice_at_s, side="right") - 1)
+    np.testing.assert_allclose(request.start, positions[k] + (splice_at_s - times[k]) * (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
+    np.testing.assert_allclose(request.start_velocity, (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
+    np.testing.assert_allclose(request.demo.poses[-1], cell.tcp[-1], atol=1e-12)
+
+    cell.tick()  # the planner takes a control period
+    cell.obstacles = []
+    cell.answer(request)
+    splice = cell.sent[-1]
+    assert splice.action == "execute" and splice.splice_from == "demo" and splice.splice_at_s == splice_at_s
+    assert cell.ex.state == "avoiding" and cell.ex.stats.splices == 1
+    while cell.states[-1].trajectory_id == "demo":
+        cell.frame()
+    handed_over = len(cell.states) - 1
+    # The new motion starts within the lead (plus a frame of ticks) of the stop, never at rest.
+    assert (handed_over - trigger) * PERIOD_NS <= (0.06 + FRAME_TICKS * 0.008) * 1e9
+    rates = [s.trajectory_rate for s in cell.states[trigger:handed_over + 1]]
+    assert min(rates) > 0.2
+    assert cell.states[-1].trajectory_id == "demo~avoid1" and cell.states[-1].mode == "executing"
+    # Joint velocity stays continuous through stop and hand-over: no step beyond the stop limit
+    # plus what the recorded demo itself does in a control period.
+    q = np.array([s.position for s in cell.states[trigger - 5:handed_over + 20]])
+    accel = np.abs(np.diff(q, n=2, axis=0)).max() / 0.008**2
+    demo_accel = np.abs(np.diff(positions, n=2, axis=0) / np.diff(times)[:-1, None] ** 2).max()
+    assert accel <= BRIDGE.stop_decel_rad_s2 + demo_accel + 1e-6
+    for _ in range(600):
+        cell.frame()
+        if cell.ex.state == "idle":
+            break
+    assert cell.ex.state == "idle" and cell.states[-1].trajectory_id == "demo~avoid1"
+    cell.tick()  # a state is measured at the start of its tick: the last setpoint shows next
+    np.testing.assert_allclose(cell.states[-1].position, positions[-1], atol=1e-9)
+
+
+def test_a_continuation_the_bridge_refuses_falls_back_to_a_plan_from_rest(world):
+    cell = BridgeCell(world)
+    place_box_ahead(cell)
+    cell.run_until_triggered()
+    (request,) = cell.plan_requests
+    cell.obstacles = []
+    cell.answer(request, start_at_rest=True)  # its first step does not carry the arm's speed on
+    refused = cell.sent[-1]
+    assert refused.splice_at_s is not None and cell.ex.state == "stopping"
+    assert cell.ex.run.trajectory.id == "demo" and cell.ex.stats.splices == 0
+    assert any("bridge refused execute" in text and "first step moves" in text for _, _, text in cell.ex.stats.events)
+    assert cell.states[-1].mode == "paused"  # resumable, not a latched safety stop
+    # At rest, with the box gone, the original path simply resumes.
+    place_box_ahead(cell)
+    cell.obstacles = []
+    for _ in range(100):
+        cell.frame()
+        if cell.sent[-1].action == "resume":
+            break
+    assert cell.sent[-1].action == "resume" and cell.ex.state == "clear"
+    assert len(cell.plan_requests) == 1
+
+
+def test_near_rest_or_with_splicing_off_it_plans_from_rest(world):
+    cell = BridgeCell(world, splice_lead_s=None)
+    place_box_ahead(cell)
+    cell.run_until_triggered()
+    assert cell.ex.state == "stopping" and cell.plan_requests == []
+    for _ in range(100):
+        cell.frame()
+        if cell.plan_requests:
+            break
+    (request,) = cell.plan_requests
+    assert request.start_velocity is None
+    np.testing.assert_allclose(request.start, cell.states[-1].position, atol=1e-9)
+    assert np.all(cell.states[-1].velocity == 0.0)
