@@ -370,7 +370,10 @@ def cell_union_hull(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     cells = np.unique(np.asarray(cells, dtype=np.int64).reshape(-1, 3), axis=0)
     corners, _ = _extreme_corners(cells, np.zeros(len(cells), dtype=np.int64))
-    return _lattice_hull(corners.astype(np.float64))
+    corners = corners.astype(np.float64)
+    is_vertex, (faces,) = _lattice_hulls(corners, np.array([0, len(corners)]))
+    vertex_number = np.cumsum(is_vertex) - 1
+    return corners[is_vertex], vertex_number[faces].astype(np.int32)
 
 
 def _extreme_corners(cells: np.ndarray, cluster: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -427,52 +430,86 @@ def _extreme_corners(cells: np.ndarray, cluster: np.ndarray) -> tuple[np.ndarray
     return low + np.stack([xk, yk, zk], axis=1), corner_cluster
 
 
-def _lattice_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closed convex hull mesh of (N, 3) float64 integer-valued points spanning 3-D.
+def _lattice_hulls(points: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Closed convex hull meshes of groups of integer-valued points, each spanning 3-D.
 
-    Returns vertices (V, 3) float64 and faces (F, 3) int32, counter-clockwise seen from
-    outside.
+    Parameters
+    ----------
+    points : (N, 3) float64 integer-valued points, group k at ``points[bounds[k]:bounds[k + 1]]``.
+    bounds : (G + 1,) int64 rising group bounds.
+
+    Returns
+    -------
+    is_vertex : (N,) bool, True for the points that are hull vertices.
+    faces : G arrays (F_k, 3) int64 of indices into ``points``, counter-clockwise seen from
+        outside.
     """
     # Lattice points are exact in float64, so qhull without facet merging ("Q0", 2-3x
     # faster on these many coplanar points) is checked exactly and redone with merging
     # only if it ever gives a degenerate or non-convex mesh. Adding the furthest points
     # first ("Q9") leaves fewer points on faces as vertices: meshes within about 1 % of
     # the merged hull's size instead of 6 %, at the same speed.
-    mesh = _oriented_if_convex(ConvexHull(points, qhull_options="Q0 Q9"), points)
-    if mesh is None:
-        mesh = _oriented_if_convex(ConvexHull(points), points)
-    if mesh is None:
-        raise ValueError(f"hull of {len(points)} lattice points: qhull gave no convex mesh")
-    return mesh
+    simplices = [ConvexHull(points[lo:hi], qhull_options="Q0 Q9").simplices for lo, hi in zip(bounds[:-1], bounds[1:])]
+    faces, convex = _outward_if_convex(points, bounds, simplices)
+    for k in np.flatnonzero(~convex):
+        lo, hi = bounds[k], bounds[k + 1]
+        merged, ok = _outward_if_convex(points[lo:hi], np.array([0, hi - lo]), [ConvexHull(points[lo:hi]).simplices])
+        if not ok[0]:
+            raise ValueError(f"hull of {hi - lo} lattice points: qhull gave no convex mesh")
+        faces[k] = merged[0] + lo
+    is_vertex = np.zeros(len(points), dtype=bool)
+    is_vertex[np.concatenate(faces).reshape(-1)] = True
+    return is_vertex, faces
 
 
-def _oriented_if_convex(hull: ConvexHull, points: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """Hull vertices and faces turned outwards, or None unless every face is a proper
-    triangle with all ``points`` on its inner side (exact for integer coordinates of less
-    than about 2^17, as cells are)."""
-    a = points[hull.simplices[:, 0]]
-    ab = points[hull.simplices[:, 1]] - a
-    ac = points[hull.simplices[:, 2]] - a
+def _outward_if_convex(
+    points: np.ndarray, bounds: np.ndarray, simplices: list[np.ndarray]
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Turn each group's hull triangles outwards and check the hull exactly.
+
+    Parameters
+    ----------
+    points, bounds : as :func:`_lattice_hulls`.
+    simplices : G arrays (F_k, 3) of qhull triangles, indices into the group's own points.
+
+    Returns
+    -------
+    faces : G arrays (F_k, 3) int64 of indices into ``points``, counter-clockwise seen from
+        outside where the group's hull is convex.
+    convex : (G,) bool, True where every triangle of the group is proper and has all the
+        group's points on its inner side (exact for integer coordinates of less than about
+        2^17, as cells are).
+    """
+    face_bounds = np.zeros(len(simplices) + 1, dtype=np.int64)
+    np.cumsum([len(s) for s in simplices], out=face_bounds[1:])
+    faces = np.concatenate(simplices) + np.repeat(bounds[:-1], np.diff(face_bounds))[:, None]
+    a = points[faces[:, 0]]
+    ab = points[faces[:, 1]] - a
+    ac = points[faces[:, 2]] - a
     # ab × ac written out: np.cross costs more than the hull for small meshes.
     normals = np.stack(
         [
             ab[:, 1] * ac[:, 2] - ab[:, 2] * ac[:, 1],
             ab[:, 2] * ac[:, 0] - ab[:, 0] * ac[:, 2],
             ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0],
-        ]
+        ],
+        axis=1,
     )
-    heights = points @ normals - np.einsum("ij,ji->i", a, normals)  # (N, F)
-    highest = heights.max(axis=0)
-    lowest = heights.min(axis=0)
+    levels = np.einsum("ij,ij->i", a, normals)
+    highest = np.empty(len(faces))
+    lowest = np.empty(len(faces))
+    for lo, hi, f_lo, f_hi in zip(bounds[:-1], bounds[1:], face_bounds[:-1], face_bounds[1:]):
+        heights = points[lo:hi] @ normals[f_lo:f_hi].T  # (N_k, F_k)
+        heights.max(axis=0, out=highest[f_lo:f_hi])
+        heights.min(axis=0, out=lowest[f_lo:f_hi])
+    highest -= levels
+    lowest -= levels
     counter_clockwise = highest <= 0.0  # every point behind ab × ac: it points outwards
-    if not np.all(counter_clockwise | (lowest >= 0.0)) or np.any(highest == lowest):
-        return None
-    remap = np.full(len(points), -1, dtype=np.int64)
-    remap[hull.vertices] = np.arange(len(hull.vertices))
-    faces = remap[hull.simplices]
+    bad = ~(counter_clockwise | (lowest >= 0.0)) | (highest == lowest)
+    convex = ~np.logical_or.reduceat(bad, face_bounds[:-1])  # a hull has at least 4 faces
     clockwise = ~counter_clockwise
     faces[clockwise] = faces[clockwise][:, ::-1]
-    return points[hull.vertices], faces.astype(np.int32)
+    return np.split(faces, face_bounds[1:-1]), convex
 
 
 def clusters_from_cells(
@@ -522,23 +559,31 @@ def clusters_from_cells(
     centroids = grid.origin_m + np.stack(weighted, axis=1) / n_points[:, None] * grid.voxel_size_m
     corners, corner_cluster = _extreme_corners(member_cells, cluster)
     bounds = np.searchsorted(corner_cluster, np.arange(n_kept + 1))
-    corners = corners.astype(np.float64)
-    clusters = []
-    for k in range(n_kept):
-        vertices_cells, faces = _lattice_hull(corners[bounds[k] : bounds[k + 1]])
-        vertices_m = grid.origin_m + vertices_cells * grid.voxel_size_m
-        clusters.append(
+    is_vertex, faces = _lattice_hulls(corners.astype(np.float64), bounds)
+    # Vertex numbers: hull vertices renumbered in order, each cluster's from zero.
+    vertex_number = np.cumsum(is_vertex) - 1
+    vertex_bounds = np.zeros(n_kept + 1, dtype=np.int64)
+    vertex_bounds[1:] = vertex_number[bounds[1:] - 1] + 1
+    vertices_m = grid.origin_m + corners[is_vertex] * grid.voxel_size_m
+    aabb_min = np.minimum.reduceat(vertices_m, vertex_bounds[:-1], axis=0)
+    aabb_max = np.maximum.reduceat(vertices_m, vertex_bounds[:-1], axis=0)
+    vertices_f4 = vertices_m.astype(np.float32)
+    return (
+        [
             Cluster(
                 centroid_m=centroids[k],
-                aabb_min_m=vertices_m.min(axis=0),
-                aabb_max_m=vertices_m.max(axis=0),
-                vertices_m=vertices_m.astype(np.float32),
-                faces=faces,
+                aabb_min_m=aabb_min[k],
+                aabb_max_m=aabb_max[k],
+                vertices_m=vertices_f4[vertex_bounds[k] : vertex_bounds[k + 1]],
+                faces=(vertex_number[faces[k]] - vertex_bounds[k]).astype(np.int32),
                 n_points=int(n_points[k]),
                 n_voxels=int(sizes[kept_labels[k]]),
             )
-        )
-    return clusters, n_small, n_large
+            for k in range(n_kept)
+        ],
+        n_small,
+        n_large,
+    )
 
 
 def cluster_points(

@@ -15,7 +15,7 @@ from services.perception.pipeline import (
     FrameRejected,
     PipelineConfig,
     VoxelGrid,
-    _oriented_if_convex,
+    _outward_if_convex,
     cell_union_hull,
     cluster_points,
     clusters_from_cells,
@@ -361,9 +361,14 @@ def test_clusters_sharing_grid_lines_get_their_own_hulls(seed, n_clusters):
 
 def test_hull_check_refuses_a_mesh_that_leaves_a_point_outside():
     cube = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
-    hull = ConvexHull(cube)
-    assert _oriented_if_convex(hull, cube) is not None
-    assert _oriented_if_convex(hull, np.vstack([cube, [[0.5, 0.5, 3.0]]])) is None
+    outlier = [[0.5, 0.5, 3.0]]
+    simplices = [ConvexHull(cube).simplices, ConvexHull(cube).simplices + 1]
+    # Two groups: the cube alone, then the outlier and the cube with the cube's hull.
+    points = np.vstack([cube, outlier, cube])
+
+    _, convex = _outward_if_convex(points, np.array([0, 8, 17]), simplices)
+
+    assert convex.tolist() == [True, False]
 
 
 # --- real clouds -----------------------------------------------------------------------------
