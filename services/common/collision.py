@@ -221,26 +221,41 @@ def prepare_trajectory(collision_model: RobotCollisionModel,
         raise ValueError("positions contain NaN or inf")
     link2base = collision_model.link_transforms(positions)
     centers = collision_model.sphere_centers_from_transforms(link2base)
-    starts = [s.start for s in collision_model.link_sphere_slices]
-    radii = collision_model.sphere_radii[:, None]
-    box_min = np.minimum.reduceat(centers - radii, starts, axis=1)
-    box_max = np.maximum.reduceat(centers + radii, starts, axis=1)
-    block_starts = np.arange(0, len(positions), _BLOCK)
-    block_min = np.minimum.reduceat(box_min, block_starts, axis=0)
-    block_max = np.maximum.reduceat(box_max, block_starts, axis=0)
+    radii = collision_model.sphere_radii
+    n, n_links = link2base.shape[:2]
     # A point x of sphere s moves by at most |Δc_s| + |R' - R| r_s between waypoints, and
     # |R' - R|₂ = 2 sin(θ/2) = sqrt(3 - trace(R'ᵀ R)) for the relative rotation angle θ.
     R = link2base[:, :, :3, :3]
     chord = np.sqrt(np.maximum(3.0 - np.einsum("nlij,nlij->nl", R[1:], R[:-1]), 0.0))
-    moved = np.diff(centers, axis=0)
+    # Sphere-major copy: reductions over a link's spheres then run over the leading axis, where
+    # numpy is several times faster than over the middle one (or with reduceat).
+    by_sphere = np.ascontiguousarray(centers.transpose(1, 0, 2))            # (S, N, 3)
+    moved = np.diff(by_sphere, axis=1)
     # einsum + sqrt: the same norm as np.linalg.norm(moved, axis=2), several times faster here
-    sphere_step = (np.sqrt(np.einsum("nsk,nsk->ns", moved, moved))
-                   + chord[:, collision_model.sphere_link_index] * collision_model.sphere_radii)
-    link_step = np.maximum.reduceat(sphere_step, starts, axis=1) if len(positions) > 1 else \
-        np.zeros((0, len(starts)))
-    arc = np.vstack([np.zeros((1, len(starts))), np.cumsum(link_step, axis=0)])
+    centre_step = np.sqrt(np.einsum("snk,snk->sn", moved, moved))          # (S, N - 1)
+    box_min = np.empty((n, n_links, 3))
+    box_max = np.empty((n, n_links, 3))
+    link_step = np.empty((n - 1, n_links))
+    for link, spheres in enumerate(collision_model.link_sphere_slices):
+        link_centers, link_radii = by_sphere[spheres], radii[spheres, None]
+        box_min[:, link] = np.min(link_centers - link_radii[..., None], axis=0)
+        box_max[:, link] = np.max(link_centers + link_radii[..., None], axis=0)
+        link_step[:, link] = np.max(centre_step[spheres] + link_radii * chord[:, link], axis=0)
+    arc = np.zeros((n, n_links))
+    np.cumsum(link_step, axis=0, out=arc[1:])
+    block_min = _per_block(box_min, np.minimum)
+    block_max = _per_block(box_max, np.maximum)
     return TrajectoryGeometry(positions, link2base, centers, box_min, box_max, block_min,
                               block_max, arc)
+
+
+def _per_block(values: np.ndarray, reduce: np.ufunc) -> np.ndarray:
+    """``reduce`` over blocks of _BLOCK consecutive rows: (N, ...) → (ceil(N / _BLOCK), ...)."""
+    full = len(values) // _BLOCK * _BLOCK
+    blocks = reduce.reduce(values[:full].reshape(-1, _BLOCK, *values.shape[1:]), axis=1)
+    if full == len(values):
+        return blocks
+    return np.concatenate([blocks, reduce.reduce(values[full:], axis=0)[None]])
 
 
 def check_trajectory(collision_model: RobotCollisionModel,

@@ -107,6 +107,8 @@ def split_params(overrides: dict) -> AllParams:
 
     Raises ValueError naming unknown parameters or the first invalid value.
     """
+    if not overrides:
+        return _DEFAULTS
     groups = {cls: {f.name for f in dataclasses.fields(cls)} for cls in (PlannerParams, DMPParams, FieldParams)}
     known = set().union(*groups.values())
     unknown = sorted(set(overrides) - known)
@@ -114,6 +116,10 @@ def split_params(overrides: dict) -> AllParams:
         raise ValueError(f"unknown parameters {unknown}; known: {sorted(known)}")
     built = {cls: cls(**{k: v for k, v in overrides.items() if k in names}) for cls, names in groups.items()}
     return AllParams(planner=built[PlannerParams], dmp=built[DMPParams], field=built[FieldParams])
+
+
+# Most requests override nothing (the parameter classes are frozen, so this is shared).
+_DEFAULTS = AllParams(planner=PlannerParams(), dmp=DMPParams(), field=FieldParams())
 
 
 @functools.lru_cache(maxsize=16)

@@ -53,7 +53,7 @@ import scipy.linalg
 import scipy.ndimage
 import scipy.signal
 
-from services.common.transforms import quat_conjugate, quat_exp, quat_log, quat_multiply, quat_normalize
+from services.common.transforms import quat_conjugate, quat_exp, quat_multiply, quat_normalize
 
 BASES = ("gaussian", "fourier")
 
@@ -218,16 +218,25 @@ def _gaussian_band(x: np.ndarray, n_basis: int, params: DMPParams) -> tuple[np.n
     index : (N, 2·_BAND + 1) int basis indices, clipped to [0, B−1].
     weight : (N, 2·_BAND + 1) ψᵢ/Σψ, zero where an index was clipped.
     """
-    i = np.arange(n_basis)
-    c = np.exp(-params.alpha_x * i / (n_basis - 1))
-    spacing = -np.diff(c)
-    h = 4.0 * math.log(2.0) / np.append(spacing, spacing[-1]) ** 2
+    c, h = _gaussian_centres(n_basis, params.alpha_x)
     u = -np.log(np.maximum(x, 1e-300)) / params.alpha_x * (n_basis - 1)
     nearest = np.clip(np.rint(u).astype(int), 0, n_basis - 1)
     raw = nearest[:, None] + np.arange(-_BAND, _BAND + 1)
     index = np.clip(raw, 0, n_basis - 1)
     psi = np.exp(-h[index] * (x[:, None] - c[index]) ** 2) * (raw == index)
     return index, psi / np.maximum(psi.sum(axis=1, keepdims=True), 1e-300)
+
+
+@functools.lru_cache(maxsize=64)
+def _gaussian_centres(n_basis: int, alpha_x: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres cᵢ (B,) and widths hᵢ (B,) of the Gaussian bases (see _gaussian_band); cached,
+    so read-only."""
+    c = np.exp(-alpha_x * np.arange(n_basis) / (n_basis - 1))
+    spacing = -np.diff(c)
+    h = 4.0 * math.log(2.0) / np.append(spacing, spacing[-1]) ** 2
+    for a in (c, h):
+        a.setflags(write=False)
+    return c, h
 
 
 def gate(x: np.ndarray, params: DMPParams) -> np.ndarray:
@@ -589,11 +598,12 @@ def quat_log_continuous(quaternions: np.ndarray, reference: np.ndarray | None = 
         r = quat_exp(reference)
         if float(np.dot(q[0], r)) < 0.0:
             q = -q
-    e = quat_log(q)
-    angle = np.linalg.norm(e, axis=1)
-    far = q[:, 3] < 0.0   # quat_log folded these to angles below π: unfold
-    e[far] *= (1.0 - 2.0 * np.pi / np.maximum(angle[far], 1e-300))[:, None]
-    return e
+    # 2 atan2(|v|, w) runs over [0, 2π) as w changes sign along the sequence, where quat_log
+    # would fold the angle back below π; e → 2 v as |v| → 0.
+    v = q[:, :3]
+    s = np.sqrt(np.einsum("ni,ni->n", v, v))
+    angle = 2.0 * np.arctan2(s, q[:, 3])
+    return v * np.where(s > 1e-12, angle / np.maximum(s, 1e-12), 2.0)[:, None]
 
 
 @dataclass(frozen=True)
@@ -650,7 +660,8 @@ class CartesianDMP:
             coupling = field.bind(free.times_s, free.quaternions)
             states = _couple(free.disc, np.ascontiguousarray(states), free.goal[:3], coupling,
                              max(1, int(getattr(coupling, "hold_steps", 1))))
-        return free.finish(states[:, 0] + free.goal[:3], states[:, 1], goal_tolerance_m, goal_tolerance_rad)
+        return free.finish((states[:, 0] + free.goal[:3])[None], states[None, :, 1], goal_tolerance_m,
+                           goal_tolerance_rad)[0]
 
     def rollouts(
         self,
@@ -670,8 +681,8 @@ class CartesianDMP:
         positions = free.states[:, 0, :3] + free.goal[:3]
         velocities = free.states[:, 1, :3]
         detours = field.detours(free.times_s, positions, free.quaternions)
-        return [free.finish(positions + shift, velocities + speed, goal_tolerance_m, goal_tolerance_rad)
-                for shift, speed in zip(detours.displacements_m, detours.velocities_m_s)], detours
+        return free.finish(positions + detours.displacements_m, velocities + detours.velocities_m_s,
+                           goal_tolerance_m, goal_tolerance_rad), detours
 
     def _free(self, start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction) -> _FreeCartesian:
         start_pose = _vector("start_pose", start_pose, 7)
@@ -702,18 +713,23 @@ class _FreeCartesian(_FreeRollout):
     rotation_error_rad: np.ndarray  # (n + 1,) angle from the goal orientation
 
     def finish(self, positions: np.ndarray, velocities: np.ndarray, tolerance_m: float,
-               tolerance_rad: float) -> CartesianRollout:
-        """The rollout of these positions (n + 1, 3) and velocities, cut where both the position
-        and the orientation have settled."""
+               tolerance_rad: float) -> list[CartesianRollout]:
+        """The rollouts of K candidate positions (K, n + 1, 3) and velocities, each cut where both
+        its position and the orientation have settled."""
         _check_positive(goal_tolerance_m=tolerance_m, goal_tolerance_rad=tolerance_rad)
-        error = np.maximum(np.linalg.norm(positions - self.goal[:3], axis=1) / tolerance_m,
+        offset = positions - self.goal[:3]
+        error = np.maximum(np.sqrt(np.einsum("knd,knd->kn", offset, offset)) / tolerance_m,
                            self.rotation_error_rad / tolerance_rad)
-        end = _settled_index(error, self.n_main)
-        converged = end is not None
-        end = len(positions) - 1 if end is None else end
-        cut = slice(0, end + 1)
-        return CartesianRollout(times_s=self.times_s[cut], poses=np.concatenate([positions[cut], self.quaternions[cut]], axis=1),
-                                linear_velocities_m_s=velocities[cut].copy(), converged=converged)
+        out = []
+        for candidate_error, candidate_positions, candidate_velocities in zip(error, positions, velocities):
+            end = _settled_index(candidate_error, self.n_main)
+            converged = end is not None
+            cut = slice(0, (len(candidate_error) - 1 if end is None else end) + 1)
+            out.append(CartesianRollout(
+                times_s=self.times_s[cut],
+                poses=np.concatenate([candidate_positions[cut], self.quaternions[cut]], axis=1),
+                linear_velocities_m_s=candidate_velocities[cut].copy(), converged=converged))
+        return out
 
 
 def _vector(name: str, value, size: int) -> np.ndarray:

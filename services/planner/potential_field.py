@@ -387,15 +387,18 @@ _RAMP_PEAK_SLOPE = 1.875
 def _normal_directions(chord: np.ndarray, count: int) -> np.ndarray:
     """``count`` unit vectors evenly around the plane normal to ``chord`` (3,), the first one
     as close to world up as that plane allows: (count, 3)."""
-    norm = float(np.linalg.norm(chord))
-    along = chord / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
-    up = np.array([0.0, 0.0, 1.0]) - along[2] * along
-    if np.linalg.norm(up) < 1e-6:     # a vertical chord: start from the x axis instead
-        up = np.array([1.0, 0.0, 0.0]) - along[0] * along
-    up /= np.linalg.norm(up)
-    side = np.cross(along, up)
+    # On floats: a handful of 3-vectors, where numpy's per-call cost would dominate.
+    cx, cy, cz = (float(c) for c in chord)
+    norm = math.sqrt(cx * cx + cy * cy + cz * cz)
+    ax, ay, az = (cx / norm, cy / norm, cz / norm) if norm > 1e-9 else (1.0, 0.0, 0.0)
+    up = (-az * ax, -az * ay, 1.0 - az * az)             # world up less its part along the chord
+    if math.sqrt(sum(u * u for u in up)) < 1e-6:         # a vertical chord: start from the x axis
+        up = (1.0 - ax * ax, -ax * ay, -ax * az)
+    up_norm = math.sqrt(sum(u * u for u in up))
+    ux, uy, uz = (u / up_norm for u in up)
+    side = np.array([ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux])
     phi = 2.0 * np.pi * np.arange(count) / count
-    return np.cos(phi)[:, None] * up + np.sin(phi)[:, None] * side
+    return np.cos(phi)[:, None] * np.array([ux, uy, uz]) + np.sin(phi)[:, None] * side
 
 
 class ClearanceField:
@@ -466,7 +469,7 @@ class ClearanceField:
         if self.reach is not None:
             keep["leave the reach"] = self._within_reach(at, rotations, shift)
         ok = np.logical_and.reduce(list(keep.values()))
-        dropped = ", ".join(f"{int(np.sum(~k))} {why}" for why, k in keep.items() if np.any(~k))
+        dropped = "" if ok.all() else ", ".join(f"{int(np.sum(~k))} {why}" for why, k in keep.items() if not k.all())
         order = np.flatnonzero(ok)[np.argsort(amplitude[ok], kind="stable")]
         window, slope = _plateau(times_s, t_in[order], t_out[order], ramp_in[order], ramp_out[order])
         size = amplitude[order, None, None] * directions[order, None, :]
@@ -620,15 +623,16 @@ def _settle_ramp(steeper: np.ndarray, columns: np.ndarray, end: np.ndarray, cap:
 def _plateau(times_s: np.ndarray, t_in: np.ndarray, t_out: np.ndarray, ramp_in: np.ndarray,
              ramp_out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Window (K, N) that is 1 on [t_in, t_out] with quintic ramps of ramp_in before and
-    ramp_out after, and its time derivative (K, N) per second."""
+    ramp_out after, and its time derivative (K, N) per second.
+
+    The ramps are clipped to [0, 1] outside their spans and t_in ≤ t_out, so the window is the
+    rise minus the fall and the slope the rise's minus the fall's, at every sample."""
     t = times_s[None, :]
-    rise, rise_slope = _smoothstep((t - (t_in - ramp_in)[:, None]) / np.maximum(ramp_in, 1e-12)[:, None])
-    fall, fall_slope = _smoothstep((t - t_out[:, None]) / np.maximum(ramp_out, 1e-12)[:, None])
-    before, after = t < t_in[:, None], t > t_out[:, None]
-    window = np.where(before, rise, np.where(after, 1.0 - fall, 1.0))
-    slope = np.where(before, rise_slope / np.maximum(ramp_in, 1e-12)[:, None],
-                     np.where(after, -fall_slope / np.maximum(ramp_out, 1e-12)[:, None], 0.0))
-    return window, slope
+    rise_span = np.maximum(ramp_in, 1e-12)[:, None]
+    fall_span = np.maximum(ramp_out, 1e-12)[:, None]
+    rise, rise_slope = _smoothstep((t - (t_in - ramp_in)[:, None]) / rise_span)
+    fall, fall_slope = _smoothstep((t - t_out[:, None]) / fall_span)
+    return rise - fall, rise_slope / rise_span - fall_slope / fall_span
 
 
 class ThesisField:
