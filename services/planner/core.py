@@ -34,7 +34,9 @@ import schemas
 from services.common import collision, kinematics
 from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import RobotModel
-from services.common.transforms import invert_transform, pose_to_matrix, quat_angle_rad
+from services.common.transforms import (
+    invert_transform, pose_to_matrix, quat_angle_rad, quat_conjugate, quat_log, quat_multiply,
+)
 from services.planner import ik_path
 from services.planner.dmp import DMP, CartesianDMP, CartesianRollout, DMPParams
 from services.planner.potential_field import (
@@ -182,6 +184,15 @@ def plan(request: schemas.PlanRequest, robot_model: RobotModel,
     return job.run(t0)
 
 
+def tcp_twist(model: RobotModel, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The TCP's linear (3,) m/s and angular (3,) rad/s velocity (base frame) at joints q
+    moving at qd, by a central difference of the forward kinematics over ±1 ms."""
+    h_s = 1e-3
+    poses = kinematics.tcp_poses(model, q_rad[None] + np.outer([h_s, -h_s], qd_rad_s))
+    turn = quat_multiply(poses[0, 3:], quat_conjugate(poses[1, 3:]))
+    return (poses[0, :3] - poses[1, :3]) / (2.0 * h_s), quat_log(turn * np.sign(turn[3] + 1e-300)) / (2.0 * h_s)
+
+
 def _reply(status: str, message: str, t0: float, **fields) -> schemas.PlanResponse:
     return schemas.PlanResponse(status=status, message=message,
                                 compute_ms=(time.perf_counter() - t0) * 1e3, **fields)
@@ -226,6 +237,7 @@ class _Plan:
         if self.dt_s > self.tau_s:
             raise ValueError(f"dt: {self.dt_s} s exceeds the duration tau {self.tau_s} s")
         self.start_q = _finite("start", request.start, (6,))
+        self.start_velocity = None if request.start_velocity is None else _finite("start_velocity", request.start_velocity, (6,))
         lower, upper = robot_model.position_lower_rad, robot_model.position_upper_rad
         if np.any(self.start_q < lower) or np.any(self.start_q > upper):
             raise ValueError(f"start: {self.start_q.tolist()} is outside the joint limits")
@@ -270,6 +282,10 @@ class _AvoidPlan(_Plan):
                                  f"from the FK of start ({self.start_pose.tolist()})")
         self.goal_pose = self.demo_poses[-1] if request.goal is None else _finite("goal", request.goal, (7,))
         self.boxes = [box_from_obstacle(o) for o in self.obstacles]
+        self.start_twist = {}
+        if self.start_velocity is not None:
+            linear, angular = tcp_twist(robot_model, self.start_q, self.start_velocity)
+            self.start_twist = dict(start_velocity_m_s=linear, start_angular_velocity_rad_s=angular)
 
     def run(self, t0: float) -> schemas.PlanResponse:
         p = self.params.planner
@@ -307,7 +323,7 @@ class _AvoidPlan(_Plan):
         """The candidate rollouts for one field strength, best first, and why any were dropped."""
         p = self.params.planner
         common = dict(goal_tolerance_m=p.goal_tolerance_m, goal_tolerance_rad=p.goal_tolerance_rad,
-                      settle_fraction=p.settle_fraction)
+                      settle_fraction=p.settle_fraction, **self.start_twist)
         if not self.boxes or field.mode == "thesis":
             coupling = ThesisField(self.boxes, field, self.tau_s) if self.boxes else None
             return [dmp.rollout(self.start_pose, self.goal_pose, self.tau_s, self.dt_s, coupling, **common)], ""
@@ -377,7 +393,7 @@ class _JointPlan(_Plan):
         p = self.params.planner
         dmp = DMP.learn(self.demo_times, self.demo_q, self.dmp_params)
         rollout = dmp.rollout(self.start_q, self.goal_q, self.tau_s, self.dt_s, goal_tolerance=p.goal_tolerance_rad,
-                              settle_fraction=p.settle_fraction)
+                              settle_fraction=p.settle_fraction, start_velocity=self.start_velocity)
         if not rollout.converged:
             return _reply("error", f"the joint DMP did not settle at the goal within {p.settle_fraction:g} τ", t0)
         q = rollout.positions

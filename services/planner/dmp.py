@@ -646,15 +646,18 @@ class CartesianDMP:
         goal_tolerance_m: float = 5e-4,
         goal_tolerance_rad: float = 1e-3,
         settle_fraction: float = 0.5,
+        start_angular_velocity_rad_s: np.ndarray | None = None,
     ) -> CartesianRollout:
         """TCP poses from ``start_pose`` to ``goal_pose`` (7,) over ``tau_s``, step ``dt_s``.
 
         ``field`` couples into the position only (the orientation follows the demo), stepped
-        with the rollout; ``start_velocity_m_s`` (3,) defaults to rest and the orientation
-        always starts at rest. The output ends once both position and orientation have settled
-        at the goal (for at most ``settle_fraction · tau_s`` after τ).
+        with the rollout; ``start_velocity_m_s`` (3,) and ``start_angular_velocity_rad_s`` (3,,
+        base frame) give the TCP's twist at the start, default rest (a rollout continuing a
+        moving arm). The output ends once both position and orientation have settled at the
+        goal (for at most ``settle_fraction · tau_s`` after τ).
         """
-        free = self._free(start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction)
+        free = self._free(start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction,
+                          start_angular_velocity_rad_s)
         states = free.states[:, :, :3]
         if field is not None:
             coupling = field.bind(free.times_s, free.quaternions)
@@ -674,17 +677,20 @@ class CartesianDMP:
         goal_tolerance_m: float = 5e-4,
         goal_tolerance_rad: float = 1e-3,
         settle_fraction: float = 0.5,
+        start_angular_velocity_rad_s: np.ndarray | None = None,
     ) -> tuple[list[CartesianRollout], object]:
         """Like :meth:`rollout`, once per detour ``field`` plans for the free path, in its order
         (best first; empty when it plans none), and the field's detours themselves."""
-        free = self._free(start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction)
+        free = self._free(start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction,
+                          start_angular_velocity_rad_s)
         positions = free.states[:, 0, :3] + free.goal[:3]
         velocities = free.states[:, 1, :3]
         detours = field.detours(free.times_s, positions, free.quaternions)
         return free.finish(positions + detours.displacements_m, velocities + detours.velocities_m_s,
                            goal_tolerance_m, goal_tolerance_rad), detours
 
-    def _free(self, start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction) -> _FreeCartesian:
+    def _free(self, start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction,
+              start_angular_velocity_rad_s=None) -> _FreeCartesian:
         start_pose = _vector("start_pose", start_pose, 7)
         goal_pose = _vector("goal_pose", goal_pose, 7)
         goal_q = quat_normalize(goal_pose[3:])
@@ -695,6 +701,9 @@ class CartesianDMP:
         velocity = np.zeros(6)
         if start_velocity_m_s is not None:
             velocity[:3] = _vector("start_velocity_m_s", start_velocity_m_s, 3)
+        if start_angular_velocity_rad_s is not None:
+            velocity[3:] = self._rotvec_rate(start_pose[3:], goal_q, e0,
+                                             _vector("start_angular_velocity_rad_s", start_angular_velocity_rad_s, 3))
         _check_grid(tau_s, dt_s, settle_fraction)
         free = self.dmp._free(start, goal, velocity, tau_s, dt_s, settle_fraction)
         e = free.states[:, 0, 3:]
@@ -702,6 +711,16 @@ class CartesianDMP:
         quats *= np.where(quats[:, 3:] < 0.0, -1.0, 1.0)     # scalar part ≥ 0, as quat_normalize
         return _FreeCartesian(free.times_s, free.states, free.n_main, free.disc, goal, quats,
                               np.linalg.norm(e, axis=1))
+
+
+    def _rotvec_rate(self, start_quat: np.ndarray, goal_quat: np.ndarray, e0: np.ndarray,
+                     angular_velocity_rad_s: np.ndarray) -> np.ndarray:
+        """d/dt of the orientation state e = log(q ⊗ ḡ) for q turning at ω (base frame):
+        (3,) rad/s, by a central difference of q(±h) = exp(±ω h) ⊗ q0 (h = 1 ms: O(h²) off)."""
+        h_s = 1e-3
+        turned = quat_multiply(quat_exp(np.outer([h_s, -h_s], angular_velocity_rad_s)), quat_normalize(start_quat)[None])
+        e = quat_log_continuous(quat_multiply(turned, quat_conjugate(goal_quat)[None]), reference=e0)
+        return (e[0] - e[1]) / (2.0 * h_s)
 
 
 @dataclass(frozen=True)

@@ -90,6 +90,21 @@ def test_rollout_starts_at_rest_unless_told():
     assert np.allclose(dmp.rollout(y[0], y[-1], 5.0, 0.01, start_velocity=v0).velocities[0], v0)
 
 
+def test_cartesian_rollout_leaves_with_the_given_twist(model):
+    demo = load_demo("pick_and_place_1", model)
+    dmp = CartesianDMP.learn(demo.times_s, demo.poses)
+    k = len(demo.times_s) // 3
+    linear, angular = np.array([0.05, 0.12, -0.02]), np.array([0.3, -0.1, -0.2])
+    rollout = dmp.rollout(demo.poses[k], demo.poses[-1], 4.0, 0.001, start_velocity_m_s=linear,
+                          start_angular_velocity_rad_s=angular)
+    p = rollout.poses
+    np.testing.assert_allclose((p[1, :3] - p[0, :3]) / 0.001, linear, atol=2e-3)
+    turn = quat_multiply(p[1, 3:], p[0, 3:] * np.array([-1, -1, -1, 1.0]))
+    np.testing.assert_allclose(2.0 * turn[:3] / 0.001, angular, atol=5e-3)  # small turn: rotvec ≈ 2 v
+    at_rest = dmp.rollout(demo.poses[k], demo.poses[-1], 4.0, 0.001).poses
+    assert quat_angle_rad(at_rest[1, 3:], at_rest[0, 3:]) < 0.1 * np.linalg.norm(angular) * 0.001
+
+
 def test_orientation_dmp_handles_more_than_half_a_turn():
     """A tool turning 270° about z (e.g. the wrist_3 spins of the real demos): no jump at π."""
     t = np.linspace(0.0, 4.0, 401)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
@@ -176,6 +178,7 @@ def test_joint_space_plan_through_an_obstacle_is_a_collision(robot, demo):
     (dict(params={"margin_m": -1.0}), "margin_m"),
     (dict(params={"n_basis": 1}), "n_basis"),
     (dict(start=np.full(6, np.nan)), "start"),
+    (dict(start_velocity=np.full(6, np.inf)), "start_velocity"),
     (dict(start=np.full(6, 10.0)), "joint limits"),
     (dict(dt=20.0), "dt"),
     (dict(tau=-1.0), "tau"),
@@ -202,3 +205,37 @@ def test_params_are_overridable_by_name(robot, demo):
     r = core.plan(_avoid(demo, [cube], params={"clearance_m": 0.06, "stiffness": 900.0}), *robot)
     assert r.status == "ok", r.message
     assert collision.check_trajectory(robot[1], r.trajectory.positions, [cube], stop_at_first=False).min_clearance_m >= 0.06
+
+
+@pytest.mark.parametrize("size_m", [0.1, 0.2])
+def test_a_plan_from_a_moving_arm_leaves_with_its_velocity_and_clears_the_cube(robot, demo, size_m):
+    """What the monitor asks for when it splices: start on the path at speed, the collision
+    about 0.25 m of tool travel ahead."""
+    model = robot[0]
+    q, t, tcp = demo.joints, demo.times_s, demo.poses
+    travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tcp[:, :3], axis=0), axis=1))])
+    centre = int(len(t) * 0.45)
+    k = int(np.searchsorted(travel, travel[centre] - size_m / 2 - 0.34))
+    velocity = (q[k + 1] - q[k]) / (t[k + 1] - t[k])
+    cube = cube_obstacle(tcp[centre, :3], size_m, obstacle_id=3)
+    request = schemas.PlanRequest(kind="avoid", demo=schemas.CartesianPath(times=t[k:] - t[k], poses=tcp[k:]),
+                                  start=q[k], start_velocity=velocity, obstacles=[cube])
+    r = core.plan(request, *robot)
+    assert r.status == "ok", r.message
+    _assert_consistent(r, robot, q[k])
+    first_step = (r.trajectory.positions[1] - r.trajectory.positions[0]) / r.trajectory.times[1]
+    assert np.abs(first_step - velocity).max() < 0.02  # the bridge refuses more than 0.1 rad/s
+    assert r.min_clearance_m >= 0.03
+    assert np.linalg.norm(r.path.poses[-1, :3] - tcp[-1, :3]) < 1e-3
+    at_rest = core.plan(dataclasses.replace(request, start_velocity=None), *robot)
+    first_step = (at_rest.trajectory.positions[1] - at_rest.trajectory.positions[0]) / at_rest.trajectory.times[1]
+    assert np.abs(first_step).max() < 0.5 * np.abs(velocity).max()  # without it the plan starts from rest
+
+
+def test_tcp_twist_matches_the_path(robot, demo):
+    q, t, tcp = demo.joints, demo.times_s, demo.poses
+    k = len(t) // 3
+    linear, angular = core.tcp_twist(robot[0], q[k], (q[k + 1] - q[k - 1]) / (t[k + 1] - t[k - 1]))
+    np.testing.assert_allclose(linear, (tcp[k + 1, :3] - tcp[k - 1, :3]) / (t[k + 1] - t[k - 1]), atol=2e-3)
+    turn = Rotation.from_quat(tcp[k + 1, 3:]) * Rotation.from_quat(tcp[k - 1, 3:]).inv()
+    np.testing.assert_allclose(angular, turn.as_rotvec() / (t[k + 1] - t[k - 1]), atol=5e-3)
