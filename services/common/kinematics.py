@@ -15,12 +15,20 @@ rotation to undo):
 Where the closed form degenerates (wrist singularity ``sin q5 ≈ 0``: only ``q4 + q6`` is
 determined, so ``q6`` is taken from a seed; at the shoulder and elbow boundaries the
 ``asin``/``acos`` arguments reach ±1), every solution is checked by forward kinematics and
-refined by a damped Newton iteration, or rejected.
+refined by a damped Newton iteration, or rejected. The check uses the UR chain's FK in closed
+form (``_fk_error_sq``: tool0 in the shoulder frame from the sines and cosines of q2, q2 + q3,
+q2 + q3 + q4, q5, q6), the same transform as the chained joint frames to 1e-11 (the URDF
+rounds its quarter turns to 1e-9 rad), in a fifth of the numpy operations.
+
+Everything runs on whole paths at once and the cost is numpy's per-call overhead (about a
+microsecond an operation at 500 poses) more than arithmetic, so the code counts operations:
+contiguous rows, one operation for several rows where it can, no tiny-array numpy.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,12 +49,35 @@ _NEWTON_DAMPING = 1e-9
 # Relative slack on the joint speed check (float rounding of the path's timing).
 _SPEED_SLACK = 1e-9
 _TWO_PI = 2.0 * np.pi
+# Guards a denominator that is zero only where the result is rejected anyway.
+_TINY = 1e-300
+# Per branch bit: the sign of the branch's square root, and the shoulder's half turn.
+_BIT_SIGN = np.array([1.0, -1.0])
+_BIT_HALF_TURN = np.array([0.0, np.pi])
 
 # Branch labels of ik_all's 8 solutions: (shoulder, wrist, elbow) bits, solution k = 4s + 2w + e.
 _ALL_SHOULDER = np.array([0, 0, 0, 0, 1, 1, 1, 1])
 _ALL_WRIST = np.array([0, 0, 1, 1, 0, 0, 1, 1])
 _ALL_ELBOW = np.array([0, 1, 0, 1, 0, 1, 0, 1])
 
+
+# Rotation columns of a quaternion (x, y, z, w) times its squared norm, as a quadratic form:
+# entry (column c, row r) is sum of _QUATERNION_TO_COLUMNS[3c + r, 4a + b] q_a q_b.
+def _quaternion_form() -> np.ndarray:
+    x, y, z, w = range(4)
+    terms = [  # column x, then y, then z; each (coefficient, a, b) of q_a q_b
+        [(1, w, w), (1, x, x), (-1, y, y), (-1, z, z)], [(2, x, y), (2, w, z)], [(2, x, z), (-2, w, y)],
+        [(2, x, y), (-2, w, z)], [(1, w, w), (-1, x, x), (1, y, y), (-1, z, z)], [(2, y, z), (2, w, x)],
+        [(2, x, z), (2, w, y)], [(2, y, z), (-2, w, x)], [(1, w, w), (-1, x, x), (-1, y, y), (1, z, z)],
+    ]
+    form = np.zeros((9, 16))
+    for entry, entry_terms in enumerate(terms):
+        for coefficient, a, b in entry_terms:
+            form[entry, 4 * a + b] = coefficient
+    return form
+
+
+_QUATERNION_TO_COLUMNS = _quaternion_form()
 
 # Columns of a frame turned by a rotation about its own axis: about x turns (y, z), about
 # y turns (z, x), about z turns (x, y).
@@ -64,6 +95,7 @@ class _Chain:
     wrist_32tcp: np.ndarray    # (4, 4)
     tcp2tool0: np.ndarray      # (4, 4)
     wrist_32gripper: np.ndarray | None  # (4, 4), None without a gripper
+    arm_plane: np.ndarray      # (2, 10) cos and sin of the joint sums → wrist-3 centre, see _fk_error_sq
     # UR geometry (m), see the module docstring.
     d1: float
     d4: float
@@ -80,7 +112,15 @@ def _chain(model: RobotModel) -> _Chain:
     gripper = None
     if "gripper" in model.collision_link_names:
         gripper = model.wrist_32tool0 @ model.tool02gripper
+    d5, l2, l3 = geometry["d5"], geometry["l2"], geometry["l3"]
+    # Rows x and z of the wrist-3 centre in the shoulder frame (height d1 left out) over
+    # cos(q2, q23, q234, q5, q6) then sin(...): l2 c2 + l3 c23 - d5 s234 and
+    # -l2 s2 - l3 s23 - d5 c234.
+    arm_plane = np.zeros((2, 10))
+    arm_plane[0, [0, 1, 7]] = l2, l3, -d5
+    arm_plane[1, [5, 6, 2]] = -l2, -l3, -d5
     return _Chain(origins=np.asarray(model.joint_origins, dtype=float), axes=axes,
+                  arm_plane=arm_plane,
                   turned_columns=tuple(_TURNED_COLUMNS[int(np.argmax(a))] for a in axes),
                   wrist_32tool0=model.wrist_32tool0,
                   wrist_32tcp=model.wrist_32tool0 @ model.tool02tcp,
@@ -148,22 +188,19 @@ def _to_columns(T: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(T[:, :3, :].transpose(2, 1, 0))
 
 
-def _pose_columns(poses: np.ndarray) -> np.ndarray:
-    """Poses (N, 7) ``[x, y, z, qx, qy, qz, qw]`` → column layout (4, 3, N).
+def _pose_columns(poses_t: np.ndarray) -> np.ndarray:
+    """Poses, transposed (7, N) ``[x, y, z, qx, qy, qz, qw]``, contiguous → column layout (4, 3, N).
 
     The same transform as ``transforms.pose_to_matrix``, written straight into the column
-    layout because the path IK spends a fifth of its time here otherwise.
+    layout: the rotation is a quadratic form of the quaternion divided by its squared norm, so
+    all nine entries are one (9, 16) @ (16, N) product of the quaternion's outer products.
     """
-    p = poses.T
-    quat = p[3:] / np.sqrt(np.einsum("kn,kn->n", p[3:], p[3:]))
-    x, y, z, w = quat
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
-    out = np.empty((4, 3, poses.shape[0]))
-    out[0, 0], out[0, 1], out[0, 2] = 1.0 - 2.0 * (yy + zz), 2.0 * (xy + wz), 2.0 * (xz - wy)
-    out[1, 0], out[1, 1], out[1, 2] = 2.0 * (xy - wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz + wx)
-    out[2, 0], out[2, 1], out[2, 2] = 2.0 * (xz + wy), 2.0 * (yz - wx), 1.0 - 2.0 * (xx + yy)
-    out[3] = p[:3]
+    quat = poses_t[3:]
+    outer = (quat[:, None] * quat[None]).reshape(16, -1)
+    out = np.empty((4, 3, poses_t.shape[1]))
+    np.divide(_QUATERNION_TO_COLUMNS @ outer, np.einsum("kn,kn->n", quat, quat),
+              out=out[:3].reshape(9, -1))
+    out[3] = poses_t[:3]
     return out
 
 
@@ -253,12 +290,47 @@ def link_transforms(model: RobotModel, q: np.ndarray) -> np.ndarray:
 
 def _wrap(angle: np.ndarray) -> np.ndarray:
     """Angles in [-π, π]."""
-    return angle - _TWO_PI * np.rint(angle / _TWO_PI)
+    return angle - _TWO_PI * np.rint(angle * (1.0 / _TWO_PI))
+
+
+def _cos_sin(angle: np.ndarray) -> np.ndarray:
+    """cos and sin of angles (...) rad, stacked (2, ...), through t = tan(angle / 2).
+
+    cos = (1 - t²) / (1 + t²), sin = 2t / (1 + t²), within 3e-16 of np.cos and np.sin: numpy
+    2.x has a SIMD tan but calls libm for double cos and sin, so this is 2-3x faster from a
+    few hundred angles on. (At angle = ±π, t is about 1.6e16, finite.)
+    """
+    t = np.tan(angle * 0.5)
+    out = np.empty((2,) + t.shape)
+    np.multiply(t, t, out=out[0])
+    inverse = 1.0 / (1.0 + out[0])
+    np.subtract(1.0, out[0], out=out[0])
+    out[0] *= inverse
+    np.multiply(t, 2.0 * inverse, out=out[1])
+    return out
+
+
+def _clip_unit(x: np.ndarray) -> np.ndarray:
+    """x clipped to [-1, 1] (two ufuncs: np.clip's dispatch costs more at these sizes)."""
+    return np.minimum(np.maximum(x, -1.0), 1.0)
+
+
+def _shoulder_frame_targets(tool0: np.ndarray, c1: np.ndarray, s1: np.ndarray) -> np.ndarray:
+    """tool0's x axis, z axis and origin in the shoulder frames of q1 (base_link turned by q1
+    about z): tool0 (4, 3, N), cos and sin of q1 (S, N) → (3 components, 3 vectors, S, N)."""
+    vectors = tool0[[0, 2, 3], :, None]                       # (3 vectors, 3 components, 1, N)
+    out = np.empty((3, 3) + c1.shape)
+    np.multiply(c1, vectors[:, 0], out=out[0])
+    out[0] += s1 * vectors[:, 1]
+    np.multiply(c1, vectors[:, 1], out=out[1])
+    out[1] -= s1 * vectors[:, 0]
+    out[2] = vectors[:, 2]
+    return out
 
 
 def _analytic(chain: _Chain, tool0: np.ndarray, shoulder: np.ndarray, wrist: np.ndarray,
               elbow: np.ndarray, q6_seed: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Closed-form solutions of chosen branches.
 
     Parameters
@@ -270,77 +342,68 @@ def _analytic(chain: _Chain, tool0: np.ndarray, shoulder: np.ndarray, wrist: np.
 
     Returns
     -------
-    q : (6, K, N) rad in [-π, π], finite but meaningless where ``exists`` is False.
+    q : (6, K, N) rad, in [-π, π] except q4 (within ±3π), finite but meaningless where
+        ``exists`` is False.
     exists : (K, N) bool. singular : (K, N) bool, |sin q5| below the singularity threshold.
+    targets : (3, 3, S, N) ``_shoulder_frame_targets`` of the returned q1, S = 1 for a single
+        shoulder bit, else K.
     Solutions are not yet checked by FK.
     """
-    x_t, y_t, z_t, p = tool0
+    shoulder_sign, wrist_sign, elbow_sign = (_BIT_SIGN[b][:, None] for b in (shoulder, wrist, elbow))
+    z_t, p = tool0[2], tool0[3]
     p3 = p - chain.d6 * z_t                                  # wrist-3 centre
-    r = np.hypot(p3[0], p3[1])
-    psi = np.arctan2(p3[1], p3[0])
-    with np.errstate(divide="ignore"):
-        ratio = chain.d4 / r
+    # At r = 0 the ratio is huge (unreachable) rather than a division by zero.
+    ratio = chain.d4 / np.maximum(np.hypot(p3[0], p3[1]), _TINY)
     reach_shoulder = np.abs(ratio) <= 1.0 + _BOUNDARY_SLACK
-    alpha = np.arcsin(np.clip(ratio, -1.0, 1.0))
-    # q1 such that the wrist-3 centre is d4 off the arm plane: sin(psi - q1) = d4 / r.
-    if shoulder.size == 1:
-        q1 = (psi - alpha if shoulder[0] == 0 else psi - np.pi + alpha)[None]
-    else:
-        q1 = np.where(shoulder[:, None] == 0, psi - alpha, psi - np.pi + alpha)
-    c1, s1 = np.cos(q1), np.sin(q1)
+    # q1 such that the wrist-3 centre is d4 off the arm plane, sin(psi - q1) = d4 / r:
+    # psi - alpha (shoulder 0) or psi - π + alpha (shoulder 1).
+    psi = np.arctan2(p3[1], p3[0])
+    alpha = np.arcsin(_clip_unit(ratio))
+    q1 = (psi - _BIT_HALF_TURN[shoulder][:, None]) - shoulder_sign * alpha
+    targets = _shoulder_frame_targets(tool0, np.cos(q1), np.sin(q1))
+    (x_sx, z_sx, p_sx), (x_sy, z_sy, _), (x_sz, z_sz, p_sz) = targets
 
-    # q5: z_tool0 is wrist_2's y axis; its component along the shoulder y axis is cos q5.
-    c5 = np.clip(c1 * z_t[1] - s1 * z_t[0], -1.0, 1.0)
-    sign5 = np.where(wrist == 0, 1.0, -1.0)[:, None]
-    s5 = np.sqrt(1.0 - c5 * c5) * sign5
-    # q2 + q3 + q4 from wrist_1's x axis, -(z_t - c5 y_S) / s5 (only its direction matters).
-    q234_y, q234_x = -z_t[2] * sign5, (c1 * z_t[0] + s1 * z_t[1]) * sign5
-    q234 = np.arctan2(q234_y, q234_x)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        norm234 = np.hypot(q234_x, q234_y)
-        c234, s234 = q234_x / norm234, q234_y / norm234
-    # q6 from the tool x axis in wrist_2's frame: x_w2 = c5 x_w1 + s5 y_S, z_w2 = z_w1.
-    xt_xs = c1 * x_t[0] + s1 * x_t[1]
-    xt_ys = c1 * x_t[1] - s1 * x_t[0]
-    q6 = np.arctan2(s234 * xt_xs + c234 * x_t[2], c5 * (s234 * x_t[2] - c234 * xt_xs) + s5 * xt_ys)
-
+    # z_tool0 is wrist_2's y axis; in the shoulder frame it is (s5 c234, c5, -s5 s234).
+    c5 = z_sy
+    s5 = wrist_sign * np.hypot(z_sx, z_sz)
     singular = np.abs(s5) < _WRIST_SINGULAR_SIN
-    if np.any(singular):   # (also replaces the 0/0 of c234, s234 at an exact singularity)
+    inverse_s5 = 1.0 / np.where(singular, 1.0, s5)           # no 0/0 at an exact singularity
+    c234, s234 = z_sx * inverse_s5, -z_sz * inverse_s5
+    q234 = np.arctan2(s234, c234)
+    # q6 from the tool x axis, (s6 s234 - c5 c6 c234, s5 c6, c5 c6 s234 + s6 c234).
+    q6 = np.arctan2(s234 * x_sx + c234 * x_sz, c5 * (s234 * x_sz - c234 * x_sx) + s5 * x_sy)
+
+    if singular.any():
         # Only q4 + q6 is fixed by the pose: take q6 from the seed, derive q234 from it.
         branch, pose = np.nonzero(singular)
-        c1s = np.broadcast_to(c1, singular.shape)[branch, pose]
-        s1s = np.broadcast_to(s1, singular.shape)[branch, pose]
+        x_s, z_s, _ = np.broadcast_to(targets, (3, 3) + singular.shape)[:, :, branch, pose].swapaxes(0, 1)
         c5s = np.broadcast_to(c5, singular.shape)[branch, pose]
         q6s = q6_seed[pose]
         c6, s6 = np.cos(q6s), np.sin(q6s)
-        x_w2 = c6 * x_t[:, pose] - s6 * y_t[:, pose]
-        x_w1 = c5s * x_w2 - s5[branch, pose] * z_t[:, pose]
-        q6 = q6 + np.zeros_like(q234)
+        x_w2 = c6 * x_s - s6 * np.cross(z_s, x_s, axis=0)      # the tool y axis is z × x
+        x_w1 = c5s * x_w2 - s5[branch, pose] * z_s
         q6[branch, pose] = q6s
-        q234[branch, pose] = np.arctan2(x_w1[2], -(c1s * x_w1[0] + s1s * x_w1[1]))
+        q234[branch, pose] = np.arctan2(x_w1[2], -x_w1[0])
         c234, s234 = np.cos(q234), np.sin(q234)
 
     # Planar two-link problem of the wrist-2 centre W = P3 - d5 z_w1 in the arm plane.
-    x = c1 * p3[0] + s1 * p3[1] + chain.d5 * s234
-    zp = chain.d1 - p3[2] - chain.d5 * c234
-    c3 = (x * x + zp * zp - chain.l2 ** 2 - chain.l3 ** 2) / (2.0 * chain.l2 * chain.l3)
+    x = (p_sx - chain.d6 * z_sx) + chain.d5 * s234
+    zp = (chain.d1 - p3[2]) - chain.d5 * c234
+    c3 = (x * x + zp * zp - (chain.l2 ** 2 + chain.l3 ** 2)) * (0.5 / (chain.l2 * chain.l3))
     reach_elbow = np.abs(c3) <= 1.0 + _BOUNDARY_SLACK
-    c3 = np.clip(c3, -1.0, 1.0)
-    sign3 = np.where(elbow == 0, 1.0, -1.0)[:, None]
-    q3 = np.arccos(c3) * sign3
-    s3 = np.sqrt(1.0 - c3 * c3) * sign3
+    c3 = _clip_unit(c3)
+    q3 = elbow_sign * np.arccos(c3)
+    s3 = elbow_sign * np.sqrt(1.0 - c3 * c3)
     q2 = np.arctan2(zp, x) - np.arctan2(chain.l3 * s3, chain.l2 + chain.l3 * c3)
 
-    shape = np.broadcast_shapes(q234.shape, q3.shape)
-    q = np.empty((6,) + shape)
-    # Only q1, q2 and q4 can leave [-π, π]: the others come straight from atan2/acos.
-    q[0] = _wrap(q1)
-    q[1] = _wrap(q2)
+    q = np.empty((6,) + q2.shape)   # q2 depends on every branch bit
+    q[0] = q1
+    q[1] = q2
     q[2] = q3
-    q[3] = _wrap(q234 - q2 - q3)
+    np.subtract(q234 - q2, q3, out=q[3])
     q[4] = np.arctan2(s5, c5)
     q[5] = q6
-    return q, reach_shoulder & reach_elbow, np.broadcast_to(singular, shape)
+    return q, reach_shoulder & reach_elbow, singular, targets
 
 
 def _branch_of(chain: _Chain, q: np.ndarray) -> tuple[int, int]:
@@ -349,9 +412,9 @@ def _branch_of(chain: _Chain, q: np.ndarray) -> tuple[int, int]:
     Shoulder 0 puts the wrist-3 centre on the +x side of the shoulder frame
     (l2 cos q2 + l3 cos(q2 + q3) - d5 sin(q2 + q3 + q4) >= 0); elbow 0 has sin q3 >= 0.
     """
-    q2, q3, q4 = q[1], q[2], q[3]
-    reach = chain.l2 * np.cos(q2) + chain.l3 * np.cos(q2 + q3) - chain.d5 * np.sin(q2 + q3 + q4)
-    return int(reach < 0.0), int(np.sin(q3) < 0.0)
+    q2, q3, q4 = float(q[1]), float(q[2]), float(q[3])
+    reach = chain.l2 * math.cos(q2) + chain.l3 * math.cos(q2 + q3) - chain.d5 * math.sin(q2 + q3 + q4)
+    return int(reach < 0.0), int(math.sin(q3) < 0.0)
 
 
 def _pose_error(chain: _Chain, tool0: np.ndarray, q_t: np.ndarray
@@ -393,26 +456,69 @@ def _refine(chain: _Chain, tool0: np.ndarray, q_t: np.ndarray) -> tuple[np.ndarr
     return q_t, (pos_err <= _ACCEPT_TOL) & (rot_err <= _ACCEPT_TOL)
 
 
-def _check_and_refine(chain: _Chain, tool0: np.ndarray, q_t: np.ndarray, exists: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def _fk_error_sq(chain: _Chain, q_t: np.ndarray, targets: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Squared error of the tool0 poses of configurations q_t (6, M) against targets.
+
+    ``targets`` (3, 3, M) are the tool0 targets' x axis, z axis and origin turned into the
+    shoulder frame of q_t's q1 (``_shoulder_frame_targets``, from cos and sin of that q1).
+    Forward kinematics in closed form there, the same transform as chaining the joint frames
+    (``_joint_frames``; the tests compare them) in a fifth of the numpy operations: tool0 has
+
+    * z axis ``(s5 c234, c5, -s5 s234)``,
+    * x axis ``(s6 s234 - c5 c6 c234, s5 c6, c5 c6 s234 + s6 c234)``,
+    * origin ``(l2 c2 + l3 c23 - d5 s234, d4, d1 - l2 s2 - l3 s23 - d5 c234) + d6 z``,
+
+    with ``c23 = cos(q2 + q3)``, ``c234 = cos(q2 + q3 + q4)``.
+
+    Returns
+    -------
+    position_sq : (M,) m², squared distance of the tool0 origins.
+    rotation_sq : (M,) |Δx|² + |Δz|² of the x and z axes, at least 4 sin²(θ / 2) of the
+        rotation error θ (the Frobenius norm over all three axes is 8 sin²(θ / 2)).
+    """
+    m = q_t.shape[1]
+    angles = q_t[1:].copy()
+    angles[1] += angles[0]
+    angles[2] += angles[1]
+    trig = _cos_sin(angles).reshape(10, m)
+    _, _, c234, c5, c6, _, _, s234, s5, s6 = trig
+    fk = np.empty((3, 3, m))                     # [component, vector: x axis, z axis, origin]
+    c5c6 = c5 * c6
+    np.subtract(s6 * s234, c5c6 * c234, out=fk[0, 0])
+    np.multiply(s5, c6, out=fk[1, 0])
+    np.add(c5c6 * s234, s6 * c234, out=fk[2, 0])
+    np.multiply(s5, c234, out=fk[0, 1])
+    fk[1, 1] = c5
+    np.multiply(s5, s234, out=fk[2, 1])
+    np.negative(fk[2, 1], out=fk[2, 1])
+    plane = chain.arm_plane @ trig
+    np.add(plane[0], chain.d6 * fk[0, 1], out=fk[0, 2])
+    np.add(chain.d6 * c5, chain.d4, out=fk[1, 2])
+    np.add(plane[1], chain.d6 * fk[2, 1], out=fk[2, 2])
+    fk[2, 2] += chain.d1
+    fk -= targets
+    squared = np.einsum("cvm,cvm->vm", fk, fk)
+    return squared[2], squared[0] + squared[1]
+
+
+def _check_and_refine(chain: _Chain, tool0: np.ndarray, targets: np.ndarray, q_t: np.ndarray,
+                      exists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """FK-check solutions q_t (6, M) for tool0 targets (4, 3, M); refine the inexact ones.
 
-    Returns q_t (refined columns replaced) and ok (M,): exists and FK within tolerance.
+    ``targets`` (3, 3, M) are the same targets in the shoulder frames of q_t (see
+    ``_fk_error_sq``). Returns q_t (refined columns replaced) and ok (M,): exists and FK within
+    tolerance.
     """
     ok = exists.copy()
     rows = np.nonzero(exists)[0]
     if rows.size == 0:
         return q_t, ok
     all_rows = rows.size == exists.size
-    target = tool0 if all_rows else tool0[:, :, rows]
-    reached = _times(_joint_frames(chain, q_t if all_rows else q_t[:, rows])[5],
-                     chain.wrist_32tool0)
-    diff = target - reached
-    position_sq = np.einsum("rm,rm->m", diff[3], diff[3])
-    # |R_target - R|_F² = 8 sin²(angle / 2): exact for small angles, unlike the trace.
-    rotation_sq = np.einsum("krm,krm->m", diff[:3], diff[:3])
-    inexact = (position_sq > _REFINE_TOL ** 2) | (rotation_sq > 2.0 * _REFINE_TOL ** 2)
-    if np.any(inexact):
+    position_sq, rotation_sq = _fk_error_sq(chain, q_t if all_rows else q_t[:, rows],
+                                            targets if all_rows else targets[:, :, rows])
+    inexact = (position_sq > _REFINE_TOL ** 2) | (rotation_sq > _REFINE_TOL ** 2)
+    if inexact.any():
         refine_rows = rows[inexact]
         refined, accepted = _refine(chain, tool0[:, :, refine_rows], q_t[:, refine_rows])
         q_t = q_t.copy()
@@ -439,10 +545,11 @@ def _all_solutions(chain: _Chain, tool0: np.ndarray, q6_seed: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The 8 branches of tool0 poses (4, 3, N), FK-checked: q (N, 8, 6), valid (N, 8)."""
     n = tool0.shape[2]
-    q, exists, _ = _analytic(chain, tool0, _ALL_SHOULDER, _ALL_WRIST, _ALL_ELBOW, q6_seed)
-    targets = np.broadcast_to(tool0[:, :, None, :], (4, 3, 8, n)).reshape(4, 3, 8 * n)
-    flat_q, flat_ok = _check_and_refine(chain, targets, q.reshape(6, 8 * n), exists.reshape(-1))
-    return flat_q.reshape(6, 8, n).transpose(2, 1, 0), flat_ok.reshape(8, n).T
+    q, exists, _, targets = _analytic(chain, tool0, _ALL_SHOULDER, _ALL_WRIST, _ALL_ELBOW, q6_seed)
+    tool0_per_solution = np.broadcast_to(tool0[:, :, None, :], (4, 3, 8, n)).reshape(4, 3, 8 * n)
+    flat_q, flat_ok = _check_and_refine(chain, tool0_per_solution, targets.reshape(3, 3, 8 * n),
+                                        q.reshape(6, 8 * n), exists.reshape(-1))
+    return _wrap(flat_q.reshape(6, 8, n).transpose(2, 1, 0)), flat_ok.reshape(8, n).T
 
 
 def ik_all(model: RobotModel, base2tcp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -560,8 +667,12 @@ def _track_labels(candidates: np.ndarray, usable: np.ndarray, start: np.ndarray)
     (M,) int label (0 or 1) per point, always a usable one.
     """
     m = candidates.shape[2]
-    d_start = np.sum(_wrap(candidates[:, :, 0] - start[:, None]) ** 2, axis=0)
-    first = int(np.argmin(np.where(usable[:, 0], d_start, np.inf)))
+    # The first point in plain Python: numpy costs more than the arithmetic on 2 x 6 numbers.
+    start_q = start.tolist()
+    d_start = [sum(math.remainder(a - b, _TWO_PI) ** 2 for a, b in zip(candidate, start_q))
+               if is_usable else math.inf
+               for candidate, is_usable in zip(candidates[:, :, 0].T.tolist(), usable[:, 0].tolist())]
+    first = int(d_start[1] < d_start[0])
     labels = np.empty(m, dtype=np.intp)
     labels[0] = first
     if m == 1:
@@ -569,16 +680,15 @@ def _track_labels(candidates: np.ndarray, usable: np.ndarray, start: np.ndarray)
     # d[l, l', j]: distance from label l at point j to label l' at point j + 1 over q5 and q6
     # (a wrist flip negates q5 and turns q6 by π; q1 is common to both candidates).
     wrist = candidates[4:]
-    d = np.sum(_wrap(wrist[:, :, None, :-1] - wrist[:, None, :, 1:]) ** 2, axis=0)
-    step = np.argmin(np.where(usable[None, :, 1:], d, np.inf), axis=1)        # (2, M - 1)
-    constant = step[0] == step[1]
-    swaps = np.cumsum((step[0] == 1) & (step[1] == 0))
+    gap = _wrap(wrist[:, :, None, :-1] - wrist[:, None, :, 1:])
+    d = np.where(usable[None, :, 1:], np.einsum("jabm,jabm->abm", gap, gap), np.inf)
+    to_one = d[:, 1] < d[:, 0]                        # (2, M - 1): next label from label 0, 1
+    constant = to_one[0] == to_one[1]
+    parity = np.logical_xor.accumulate(to_one[0] > to_one[1])   # of the swaps up to each step
     last_constant = np.maximum.accumulate(np.where(constant, np.arange(m - 1), -1))
-    anchored = last_constant >= 0
     anchor = np.maximum(last_constant, 0)
-    base = np.where(anchored, step[0, anchor], first)
-    parity = swaps - np.where(anchored, swaps[anchor], 0)
-    labels[1:] = base ^ (parity & 1)
+    base = np.where(last_constant >= 0, to_one[0, anchor] ^ parity[anchor], bool(first))
+    labels[1:] = base ^ parity
     return labels
 
 
@@ -590,6 +700,7 @@ def _index_summary(indices: np.ndarray, limit: int = 10) -> str:
 
 def _validate_path(times_s: np.ndarray, poses: np.ndarray, start_q: np.ndarray, model: RobotModel
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Checked (times (N,), poses transposed to a contiguous (7, N), start_q (6,))."""
     times = np.asarray(times_s, dtype=float)
     poses = np.asarray(poses, dtype=float)
     start = np.asarray(start_q, dtype=float)
@@ -599,19 +710,22 @@ def _validate_path(times_s: np.ndarray, poses: np.ndarray, start_q: np.ndarray, 
         raise ValueError(f"poses must have shape ({times.shape[0]}, 7), got {poses.shape}")
     if start.shape != (6,):
         raise ValueError(f"start_q must have shape (6,), got {start.shape}")
-    for name, a in (("times_s", times), ("poses", poses), ("start_q", start)):
+    # Strided rows would make every elementwise op on the poses several times slower.
+    poses_t = np.ascontiguousarray(poses.T)
+    for name, a in (("times_s", times), ("poses", poses_t), ("start_q", start)):
         if not np.isfinite(a).all():
             raise ValueError(f"{name} contains NaN or inf")
     if (times[1:] <= times[:-1]).any():
         raise ValueError(f"times_s must increase strictly, got a step of {np.diff(times).min()} s")
-    norm_error = np.abs(np.sqrt(np.einsum("nk,nk->n", poses[:, 3:], poses[:, 3:])) - 1.0)
-    if (norm_error > 1e-3).any():
+    norm_sq = np.einsum("kn,kn->n", poses_t[3:], poses_t[3:])
+    if ((norm_sq < (1.0 - 1e-3) ** 2) | (norm_sq > (1.0 + 1e-3) ** 2)).any():
+        norm_error = np.abs(np.sqrt(norm_sq) - 1.0)
         bad = np.nonzero(norm_error > 1e-3)[0]
         raise ValueError(f"pose quaternions must have unit norm; indices {_index_summary(bad)} "
                          f"are off by up to {norm_error.max():.3g}")
-    if np.any(start < model.position_lower_rad) or np.any(start > model.position_upper_rad):
+    if ((start < model.position_lower_rad) | (start > model.position_upper_rad)).any():
         raise ValueError(f"start_q {start.tolist()} is outside the joint limits")
-    return times, poses, start
+    return times, poses_t, start
 
 
 def path_ik(model: RobotModel, times_s: np.ndarray, poses: np.ndarray, start_q: np.ndarray
@@ -635,16 +749,18 @@ def path_ik(model: RobotModel, times_s: np.ndarray, poses: np.ndarray, start_q: 
     PathIKResult. No point is skipped: unreachable points and steps faster than the joint
     speed limits are listed by index and make ``ok`` False.
     """
-    times, poses, start = _validate_path(times_s, poses, start_q, model)
+    times, poses_t, start = _validate_path(times_s, poses, start_q, model)
     chain = _chain(model)
     n = times.shape[0]
-    tool0 = _times(_pose_columns(poses), chain.tcp2tool0)
+    tool0 = _times(_pose_columns(poses_t), chain.tcp2tool0)
     shoulder, elbow = _branch_of(chain, start)
     shoulder_bit, wrist_bits, elbow_bit = np.array([shoulder]), np.array([0, 1]), np.array([elbow])
 
-    # Both wrist branches of the start's (shoulder, elbow) branch at every point.
-    cand, exists, singular = _analytic(chain, tool0, shoulder_bit, wrist_bits, elbow_bit,
-                                       np.full(n, start[5]))
+    # Both wrist branches of the start's (shoulder, elbow) branch at every point; one q1, so
+    # one set of shoulder-frame targets for both.
+    cand, exists, singular, targets = _analytic(chain, tool0, shoulder_bit, wrist_bits, elbow_bit,
+                                                np.full(n, start[5]))
+    targets = targets[:, :, 0]
     usable = exists & ~singular
     resolved = usable[0] | usable[1]
     chosen = np.zeros((6, n))
@@ -661,31 +777,38 @@ def path_ik(model: RobotModel, times_s: np.ndarray, poses: np.ndarray, start_q: 
         q6_seed = previous[5]
         if i > 1 and resolved[i - 2] and resolved[i - 1]:
             q6_seed = previous[5] + _wrap(previous[5] - chosen[5, i - 2])
-        c, e, _ = _analytic(chain, tool0[:, :, i:i + 1], shoulder_bit, wrist_bits, elbow_bit,
-                            np.array([q6_seed]))
+        c, e, _, t = _analytic(chain, tool0[:, :, i:i + 1], shoulder_bit, wrist_bits, elbow_bit,
+                               np.array([q6_seed]))
         distance = np.where(e[:, 0], np.sum(_wrap(c[:, :, 0] - previous[:, None]) ** 2, 0), np.inf)
         chosen[:, i] = c[:, int(np.argmin(distance)), 0]
+        targets[:, :, i] = t[:, :, 0, 0]
         resolved[i] = True
 
-    chosen, checked = _check_and_refine(chain, tool0, chosen, resolved)
-    no_solution = np.nonzero(~checked)[0]
+    chosen, checked = _check_and_refine(chain, tool0, targets, chosen, resolved)
+    no_solution = np.flatnonzero(~checked)
 
-    # Continuous unwrapping from start_q over the solved points, in path order.
-    positions = np.full((n, 6), np.nan)
-    rows = np.nonzero(checked)[0]
-    if rows.size:
-        solved = chosen if rows.size == n else chosen[:, rows]
+    # Continuous unwrapping from start_q over the solved points, in path order; (6, N) here.
+    joints = np.full((6, n), np.nan)
+    if no_solution.size < n:
+        solved = chosen if no_solution.size == 0 else chosen[:, checked]
         steps = np.empty_like(solved)
-        steps[:, 0] = solved[:, 0] - start
-        steps[:, 1:] = solved[:, 1:] - solved[:, :-1]
-        positions[rows] = (start[:, None] + np.cumsum(_wrap(steps), axis=1)).T
-    beyond = np.any((positions < model.position_lower_rad)
-                    | (positions > model.position_upper_rad), axis=1)
-    outside = np.nonzero(beyond)[0]
-    positions[outside] = np.nan
+        np.subtract(solved[:, 0], start, out=steps[:, 0])
+        np.subtract(solved[:, 1:], solved[:, :-1], out=steps[:, 1:])
+        unwrapped = np.cumsum(_wrap(steps), axis=1)
+        unwrapped += start[:, None]
+        if no_solution.size == 0:
+            joints = unwrapped
+        else:
+            joints[:, checked] = unwrapped
+    beyond = ((joints < model.position_lower_rad[:, None])
+              | (joints > model.position_upper_rad[:, None])).any(axis=0)
+    outside = np.flatnonzero(beyond)
+    if outside.size:
+        joints[:, outside] = np.nan
     unreachable = np.union1d(no_solution, outside) if outside.size else no_solution
 
-    jumps = _speed_jumps(model, times, positions, start)
+    jumps = _speed_jumps(model, times, joints, start)
+    positions = np.ascontiguousarray(joints.T)
     ok = unreachable.size == 0 and jumps.size == 0
     message = ""
     if not ok:
@@ -704,14 +827,16 @@ def path_ik(model: RobotModel, times_s: np.ndarray, poses: np.ndarray, start_q: 
     return PathIKResult(positions, ok, unreachable, jumps, message)
 
 
-def _speed_jumps(model: RobotModel, times: np.ndarray, positions: np.ndarray, start: np.ndarray
+def _speed_jumps(model: RobotModel, times: np.ndarray, joints: np.ndarray, start: np.ndarray
                  ) -> np.ndarray:
-    """Indices i whose step from i - 1 (start_q for i = 0, over the first interval) is too fast."""
+    """Indices i whose step from i - 1 (start_q for i = 0, over the first interval) is faster
+    than a joint speed limit; joints (6, N) rad, NaN columns never count as a jump."""
     dt = np.empty_like(times)
     dt[0] = times[1] - times[0]
-    dt[1:] = times[1:] - times[:-1]
-    steps = np.empty_like(positions)
-    steps[0] = positions[0] - start
-    steps[1:] = positions[1:] - positions[:-1]
-    limit = (model.velocity_limit_rad_s * (1.0 + _SPEED_SLACK)) * dt[:, None]
-    return np.nonzero(np.any(np.abs(steps) > limit, axis=1))[0]
+    np.subtract(times[1:], times[:-1], out=dt[1:])
+    steps = np.empty_like(joints)
+    np.subtract(joints[:, 0], start, out=steps[:, 0])
+    np.subtract(joints[:, 1:], joints[:, :-1], out=steps[:, 1:])
+    np.abs(steps, out=steps)
+    limit = (model.velocity_limit_rad_s * (1.0 + _SPEED_SLACK))[:, None] * dt
+    return np.flatnonzero((steps > limit).any(axis=0))
