@@ -29,6 +29,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import ConvexHull
 
 import schemas
 from services.common import collision, kinematics
@@ -66,7 +67,7 @@ class PlannerParams:
         which ends on time, where K = 225 ends 1.3 s late and the original's K = 100 later still;
         detours bring their own ramps, so the stiffness does not shape the avoidance).
     speed_fraction : fraction of each joint's URDF speed limit the timing may use.
-    max_time_scale : largest uniform slow-down accepted before a step counts as a joint jump.
+    max_time_scale : largest local slow-down accepted before a step counts as a joint jump.
     goal_tolerance_m, goal_tolerance_rad : the rollout ends once it stays this close to the goal.
     settle_fraction : longest settling after τ, as a fraction of τ.
     start_pose_tolerance_m, start_pose_tolerance_rad : a request's start_pose must agree this
@@ -182,6 +183,24 @@ def plan(request: schemas.PlanRequest, robot_model: RobotModel,
     except ValueError as e:
         return _reply("invalid_request", str(e), t0)
     return job.run(t0)
+
+
+def warm_up(robot_model: RobotModel, collision_model: RobotCollisionModel) -> schemas.PlanResponse:
+    """Plan once around a cube beside a short straight TCP line from the UR's ready pose, so
+    the first real request is not the one that fills the caches (about 2.5× slower)."""
+    ready_q = np.array([0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0])
+    start = kinematics.tcp_poses(robot_model, ready_q)
+    times = np.linspace(0.0, 2.0, 101)
+    poses = np.repeat(start[None], len(times), axis=0)
+    poses[:, 1] -= 0.3 * (3 * (times / 2.0) ** 2 - 2 * (times / 2.0) ** 3)  # from rest to rest
+    cube_center = start[:3] + np.array([0.0, -0.15, 0.0])
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float) * 0.02 + cube_center
+    hull = ConvexHull(corners)
+    cube = schemas.Obstacle(id=0, centroid=cube_center, aabb_min=corners.min(axis=0), aabb_max=corners.max(axis=0),
+                            vertices=corners.astype(np.float32), faces=hull.simplices.astype(np.int32), n_points=8)
+    request = schemas.PlanRequest(kind="avoid", demo=schemas.CartesianPath(times=times, poses=poses), start=ready_q,
+                                  obstacles=[cube])
+    return plan(request, robot_model, collision_model)
 
 
 def tcp_twist(model: RobotModel, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -401,11 +420,12 @@ class _JointPlan(_Plan):
         if len(outside):
             return _reply("unreachable", f"{len(outside)} points outside the joint limits at indices "
                                          f"{outside[:10].tolist()}", t0, ik_failures=int(len(outside)))
-        scale, worst = ik_path.required_time_scale(self.model, rollout.times_s, q, self.start_q, p.speed_fraction)
-        if scale > p.max_time_scale:
-            return _reply("unreachable", f"joint step {worst} needs the plan slowed ×{scale:.1f} "
+        scales = ik_path.step_scales(self.model, rollout.times_s, q, self.start_q, p.speed_fraction)
+        worst = int(np.argmax(scales))
+        if scales[worst] > p.max_time_scale:
+            return _reply("unreachable", f"joint step {worst} needs the plan slowed ×{scales[worst]:.1f} "
                                          f"(at most ×{p.max_time_scale:g})", t0)
-        times = rollout.times_s * max(scale, 1.0)
+        times = ik_path.slowed_times(rollout.times_s, scales)
         hit, clearance = self.recheck(q)
         if hit is not None:
             return _reply("collision", "the joint-space plan collides: " + _hit_message(hit, f"at waypoint {hit.index}"), t0)

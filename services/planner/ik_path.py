@@ -1,9 +1,11 @@
 """Joint trajectory of a planned TCP path: IK on one branch, then timing within the speed limits.
 
-The path keeps the DMP's timing, i.e. the demonstrated speed profile. Only when some joint
-would exceed its speed limit is the whole path slowed down, uniformly, by the least factor that
-brings every joint within ``speed_fraction`` of its limit (the original slowed every replan
-×3 regardless, bug 11). A factor above ``max_time_scale`` means a jump (a branch flip or a
+The path keeps the DMP's timing, i.e. the demonstrated speed profile. Only where some joint
+would exceed its speed limit is the path slowed down, locally, by the least factor that brings
+every joint within ``speed_fraction`` of its limit, the factor easing in and out at
+``SCALE_RATE_PER_S`` (the original slowed every replan ×3 regardless, bug 11). Elsewhere, and
+in particular at the start, the timing is the DMP's own: a plan that continues a moving arm
+keeps its velocity there. A factor above ``max_time_scale`` means a jump (a branch flip or a
 near-singular stretch), which is reported rather than crawled through.
 """
 
@@ -23,9 +25,9 @@ class JointPath:
 
     Attributes
     ----------
-    times_s : (N,) s from 0: the path's times times ``time_scale``.
+    times_s : (N,) s from 0: the path's times, slowed where a joint would be too fast.
     positions : (N, 6) rad; NaN rows where unreachable.
-    time_scale : ≥ 1, the uniform slow-down applied.
+    time_scale : ≥ 1, the largest local slow-down applied.
     ok : every point reachable and every step within the speed limits.
     unreachable_indices : (K,) int.
     message : "" when ok, else what failed, with indices.
@@ -39,9 +41,15 @@ class JointPath:
     message: str
 
 
-def required_time_scale(model: RobotModel, times_s: np.ndarray, positions: np.ndarray,
-                        start_q: np.ndarray, speed_fraction: float = 1.0) -> tuple[float, int]:
-    """Least uniform slow-down that keeps every joint within speed_fraction of its limit.
+#: How fast the local slow-down may change, per second of path time (from ×1 to ×1.5 over
+#: 0.25 s): a joint's speed then changes by at most about twice its speed per second.
+SCALE_RATE_PER_S = 2.0
+
+
+def step_scales(model: RobotModel, times_s: np.ndarray, positions: np.ndarray, start_q: np.ndarray,
+                speed_fraction: float = 1.0) -> np.ndarray:
+    """How many times slower each step must run to keep every joint within speed_fraction of
+    its limit.
 
     Parameters
     ----------
@@ -50,13 +58,26 @@ def required_time_scale(model: RobotModel, times_s: np.ndarray, positions: np.nd
 
     Returns
     -------
-    (scale ≥ 0, index of the step that needs it).
+    (N,) ≥ 0: step i runs from point i − 1 (start_q for i = 0) to point i.
     """
     dt = np.diff(times_s, prepend=times_s[0] - (times_s[1] - times_s[0]))
     steps = np.abs(np.diff(positions, axis=0, prepend=start_q[None]))
-    ratio = (steps / (model.velocity_limit_rad_s * speed_fraction)).max(axis=1) / dt
-    worst = int(np.argmax(ratio))
-    return float(ratio[worst]), worst
+    return (steps / (model.velocity_limit_rad_s * speed_fraction)).max(axis=1) / dt
+
+
+def slowed_times(times_s: np.ndarray, scales: np.ndarray, rate_per_s: float = SCALE_RATE_PER_S) -> np.ndarray:
+    """The path's times with each step stretched by the least factor ≥ max(1, scales) that
+    changes by at most ``rate_per_s`` per second: (N,) s, from times_s[0].
+
+    The factor is the upper envelope of cones of slope ``rate_per_s`` over every step's need, so
+    it is 1 wherever no need is near and the speed profile eases into and out of a slow stretch.
+    """
+    need = np.maximum(scales, 1.0)
+    t = np.asarray(times_s, dtype=float)
+    ahead = np.maximum.accumulate(need + rate_per_s * t) - rate_per_s * t
+    behind = np.maximum.accumulate((need - rate_per_s * t)[::-1])[::-1] + rate_per_s * t
+    factor = np.maximum(ahead, behind)
+    return t[0] + np.concatenate([[0.0], np.cumsum(np.diff(t) * factor[1:])])
 
 
 def joint_path(model: RobotModel, times_s: np.ndarray, poses: np.ndarray, start_q: np.ndarray,
@@ -81,12 +102,12 @@ def joint_path(model: RobotModel, times_s: np.ndarray, poses: np.ndarray, start_
     if len(ik.unreachable_indices):
         return JointPath(times_s, ik.positions, 1.0, False, ik.unreachable_indices,
                          ik.message)
-    scale, worst = required_time_scale(model, times_s, ik.positions, np.asarray(start_q, float),
-                                       speed_fraction)
-    if scale > max_time_scale:
+    scales = step_scales(model, times_s, ik.positions, np.asarray(start_q, float), speed_fraction)
+    worst = int(np.argmax(scales))
+    if scales[worst] > max_time_scale:
         return JointPath(times_s, ik.positions, 1.0, False, np.zeros(0, dtype=int),
-                         f"joint step {worst} needs the path slowed ×{scale:.1f} to stay within "
+                         f"joint step {worst} needs the path slowed ×{scales[worst]:.1f} to stay within "
                          f"{speed_fraction:.0%} of the joint speed limits (at most ×{max_time_scale:g} "
                          "accepted): a jump in the IK branch")
-    scale = max(scale, 1.0)
-    return JointPath(times_s * scale, ik.positions, scale, True, np.zeros(0, dtype=int), "")
+    return JointPath(slowed_times(times_s, scales), ik.positions, max(float(scales[worst]), 1.0), True,
+                     np.zeros(0, dtype=int), "")

@@ -8,6 +8,7 @@ gets ``PlanResponse(status="invalid_request", message=...)``, a planner failure
 
 from __future__ import annotations
 
+import logging
 import sys
 import threading
 
@@ -19,7 +20,9 @@ from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import RobotConfig, load_robot
 from services.common.service import service_main
 
-from .core import plan
+from .core import plan, warm_up
+
+log = logging.getLogger(__name__)
 
 
 def error_response(status: str, message: str) -> schemas.PlanResponse:
@@ -31,6 +34,8 @@ def run(bus: Bus, args, stop: threading.Event) -> None:
     robot = from_dict(RobotConfig, settings.get("robot", {}), f"{args.config or 'config'}: robot")
     model = load_robot(robot)
     collision_model = RobotCollisionModel(model, padding_m=float(settings.get("link_padding_m", 0.0)))
+    warm = warm_up(model, collision_model)
+    log.info("warmed up: a plan around a cube in %.1f ms (%s)", warm.compute_ms, warm.status)
     bus.queryable(
         keys.planner_plan(bus.prefix),
         lambda request: plan(request, model, collision_model),

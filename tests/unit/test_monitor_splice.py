@@ -16,7 +16,7 @@ from services.bridge.base import SimulatedClock
 from services.bridge.controller import BridgeConfig, BridgeController
 from services.bridge.fakes import FakeUrRobot
 from services.bridge.ur_rtde_bridge import UrRtdeArm, UrRtdeConfig
-from services.common import kinematics
+from services.common import collision, kinematics
 from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import load_robot
 from services.monitor.executive import BridgeCommand, Executive, Inputs, MonitorConfig, PlanQuery
@@ -191,3 +191,35 @@ def test_near_rest_or_with_splicing_off_it_plans_from_rest(world):
     assert request.start_velocity is None
     np.testing.assert_allclose(request.start, cell.states[-1].position, atol=1e-9)
     assert np.all(cell.states[-1].velocity == 0.0)
+
+
+def test_the_real_planner_answers_a_box_dropped_ahead_with_a_splice_the_bridge_accepts(world):
+    """A box appears 0.2 m clear of the moving arm on its path; the real planner's continuation
+    keeps the arm's velocity (the bridge would refuse a first step 0.1 rad/s off), is spliced
+    in, and the arm then follows it clear of the box to the goal."""
+    from services.planner import core
+
+    model, collision_model, demo, tcp = world
+    cell = BridgeCell(world)
+    while cell.states[-1].trajectory_time_s < 2.2:
+        cell.frame()
+    spheres = collision_model.sphere_centers(cell.states[-1].position[None])[0]
+    clear_of_arm = np.min(np.linalg.norm(spheres[None] - tcp[:, None, :3], axis=2) - collision_model.sphere_radii, axis=1)
+    landing = cell.states[-1].trajectory_index + int(np.argmax(clear_of_arm[cell.states[-1].trajectory_index:] > 0.2))
+    cell.obstacles = [Box(1, np.full(3, 0.1), tcp[landing, :3]).as_obstacle()]
+    cell.run_until_triggered(max_frames=5)
+    (request,) = cell.plan_requests
+    response = core.plan(request, model, collision_model)
+    assert response.status == "ok", response.message
+    cell.carry_out(cell.ex.on_plan(response, schemas.ObstacleSet(obstacles=cell.obstacles), cell.states[-1], cell.clock.now_ns()))
+    assert cell.sent[-1].splice_at_s is not None and cell.ex.stats.splices == 1, cell.ex.stats.events
+    for _ in range(600):
+        cell.frame()
+        if cell.ex.state == "idle":
+            break
+    assert cell.ex.state == "idle" and cell.states[-1].trajectory_id == "demo~avoid1", cell.ex.stats.events
+    before_hand_over = [s.trajectory_rate for s in cell.states if s.trajectory_id == "demo" and s.trajectory_time_s > 2.2]
+    assert min(before_hand_over) > 0.2  # it never came to rest
+    executed = np.array([s.position for s in cell.states])
+    check = collision.check_trajectory(collision_model, executed, collision.prepare_obstacles(cell.obstacles), margin_m=0.0)
+    assert check.first_hit is None and check.min_clearance_m > 0.02

@@ -13,7 +13,7 @@ from services.common import collision, kinematics
 from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import load_robot
 from services.common.transforms import pose_to_matrix, quat_angle_rad
-from services.planner import core
+from services.planner import core, ik_path
 from services.planner.thesis_scenarios import (
     OBSTACLE_ABOVE, OBSTACLE_BELOW, cube_obstacle, load_demo, near_start_goal_scenarios,
 )
@@ -139,9 +139,15 @@ def test_a_fast_demo_is_slowed_just_enough(robot, demo):
     assert r.status == "ok", r.message
     _assert_consistent(r, robot, demo.joints[0])
     q, t = r.trajectory.positions, r.trajectory.times
-    ratio = (np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None] / robot[0].velocity_limit_rad_s).max()
-    assert ratio == pytest.approx(1.0, abs=1e-6)  # the uniform slow-down is the least one
+    ratio = (np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None] / robot[0].velocity_limit_rad_s).max(axis=1)
+    assert ratio.max() == pytest.approx(1.0, abs=1e-6)  # slowed just enough where it must be
     assert t[-1] > fast.times[-1]
+    # ... and only there: the slow-down eases in and out (at most ×2 per second of path time),
+    # the rest keeps the DMP's timing (its step is the request's dt).
+    dt = 0.01
+    stretch = np.diff(t) / dt
+    assert stretch.min() == pytest.approx(1.0) and stretch.max() > 1.2
+    assert np.abs(np.diff(stretch)).max() <= ik_path.SCALE_RATE_PER_S * dt + 1e-9
 
 
 def test_start_pose_is_where_the_path_starts(robot, demo):
