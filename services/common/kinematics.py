@@ -342,8 +342,8 @@ def _analytic(chain: _Chain, tool0: np.ndarray, shoulder: np.ndarray, wrist: np.
 
     Returns
     -------
-    q : (6, K, N) rad, in [-π, π] except q4 (within ±3π), finite but meaningless where
-        ``exists`` is False.
+    q : (6, K, N) rad, not wrapped (q1 within [-2π, 3π/2], q4 within ±3π, the others in
+        [-π, π]), finite but meaningless where ``exists`` is False.
     exists : (K, N) bool. singular : (K, N) bool, |sin q5| below the singularity threshold.
     targets : (3, 3, S, N) ``_shoulder_frame_targets`` of the returned q1, S = 1 for a single
         shoulder bit, else K.
@@ -658,7 +658,7 @@ def _track_labels(candidates: np.ndarray, usable: np.ndarray, start: np.ndarray)
 
     Parameters
     ----------
-    candidates : (6, 2, M) wrapped solutions.
+    candidates : (6, 2, M) solutions, rad (any turn: distances are taken modulo 2π).
     usable : (2, M) bool, at least one True per point.
     start : (6,)
 
