@@ -29,6 +29,7 @@ Decisions (ARCHITECTURE.md §4, issue 7):
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
 import logging
@@ -90,8 +91,12 @@ class MonitorConfig:
     rest_speed_rad_s : float
         Joint speeds below this count as at rest (plans start from a resting arm).
     splice_lead_s : float or None
-        How far ahead on the predicted stop an avoiding plan leaves the running path, s: the
-        time the plan, its re-check and the command may take (None: always plan at rest).
+        Least time ahead on the predicted stop at which an avoiding plan leaves the running
+        path, s (None: always plan at rest). The lead used is 1.5 × the slowest of the last
+        few plan round trips plus two control periods (the time the plan, its re-check and the
+        command take), at least this and at most ``splice_lead_max_s``.
+    splice_lead_max_s : float
+        Longest lead: beyond it the arm is nearly at rest and planning at rest costs little.
     splice_min_rate : float
         Splice only if the arm will still move at least this share of the path's speed there;
         slower, it is nearly at rest and the plan starts from rest.
@@ -107,8 +112,9 @@ class MonitorConfig:
     progress_window: int = 200
     replan_retry_s: float = 0.2
     rest_speed_rad_s: float = 1e-3
-    splice_lead_s: float | None = 0.06
-    splice_min_rate: float = 0.2
+    splice_lead_s: float | None = 0.04
+    splice_lead_max_s: float = 0.15
+    splice_min_rate: float = 0.05
 
     def __post_init__(self):
         for name in ("trigger_distance_m", "perception_max_age_ms", "state_max_age_ms", "replan_retry_s"):
@@ -117,6 +123,9 @@ class MonitorConfig:
         for name in ("debounce_frames", "clear_frames_to_resume", "progress_window"):
             if getattr(self, name) < 1:
                 raise ValueError(f"monitor.{name}: expected >= 1, got {getattr(self, name)}")
+        if self.splice_lead_s is not None and not self.splice_lead_max_s >= self.splice_lead_s:
+            raise ValueError(f"monitor.splice_lead_max_s: expected >= splice_lead_s ({self.splice_lead_s} s), "
+                             f"got {self.splice_lead_max_s}")
         for name in ("horizon_s", "splice_lead_s"):
             value = getattr(self, name)
             if value is not None and not value > 0.0:
@@ -170,6 +179,7 @@ class Splice:
     tcp_poses: np.ndarray                # (N, 7) its TCP poses
     index: int                           # the run's progress when it was asked for
     at_s: float                          # trajectory time of the hand-over
+    lead_s: float                        # how long after the stop the arm was predicted there
 
 
 @dataclass
@@ -211,6 +221,9 @@ class Executive:
         self._trajectory_ids = itertools.count(1)
         self._last_obstacles_stamp = -1
         self._splice: Splice | None = None
+        self._plan_asked_ns = 0
+        # Plan round trips seen (s), for the splice lead; the first guess is a loaded machine's.
+        self._plan_round_trips_s: collections.deque = collections.deque([0.04], maxlen=5)
 
     # ----------------------------------------------------------------------------- requests
 
@@ -364,6 +377,7 @@ class Executive:
                     return [stop]
                 self.state = "replanning"
                 self._awaiting = "plan"
+                self._plan_asked_ns = inputs.now_ns
                 return [stop, query]
             else:
                 self.state = "waiting"
@@ -385,6 +399,7 @@ class Executive:
                 self.state = "target_blocked"
                 return []
             self._awaiting = "plan"
+            self._plan_asked_ns = inputs.now_ns
             return [PlanQuery(self._plan_request(run, js, obstacles))]
 
         if self.state in ("waiting", "target_blocked"):
@@ -427,6 +442,8 @@ class Executive:
         into the moving arm when it was asked for as a continuation)."""
         self._awaiting = ""
         splice, self._splice = self._splice, None
+        if response is not None and self._plan_asked_ns:
+            self._plan_round_trips_s.append((now_ns - self._plan_asked_ns) * 1e-9)
         run = self.run
         if run is None or self.state != "replanning":
             return []
@@ -454,7 +471,9 @@ class Executive:
             self.state = fallback
             return []
         if splice is not None and not self._can_still_splice(splice, js):
-            self._log_event(now_ns, f"plan came too late to splice at {splice.at_s:.3f} s: plan again from rest")
+            where = "" if js is None else f"; the arm is at {js.trajectory_time_s} s of {js.trajectory_id!r}"
+            self._log_event(now_ns, f"plan came too late to splice at {splice.at_s:.3f} s (planned in "
+                                    f"{response.compute_ms:.1f} ms{where}): plan again from rest")
             self.state = fallback
             return []
         run.trajectory = trajectory
@@ -506,7 +525,9 @@ class Executive:
         # the state's trajectory time is that of the setpoint sent one period after its stamp.
         since_state_s = max(0.0, (now_ns - js.stamp_ns) * 1e-9 - self.follower.control_period_s)
         s_now, rate_now = coast(times, positions, js.trajectory_time_s, js.trajectory_rate, 1.0, self.follower, since_state_s)
-        at_s, rate_at = coast(times, positions, s_now, rate_now, 0.0, self.follower, cfg.splice_lead_s)
+        lead_s = min(max(1.5 * max(self._plan_round_trips_s) + 2 * self.follower.control_period_s, cfg.splice_lead_s),
+                     cfg.splice_lead_max_s)
+        at_s, rate_at = coast(times, positions, s_now, rate_now, 0.0, self.follower, lead_s)
         k = int(np.searchsorted(times, at_s, side="right"))  # first point after the hand-over
         if rate_at < cfg.splice_min_rate or k >= len(times) - 2 or at_s >= times[collision.index]:
             return None
@@ -516,7 +537,8 @@ class Executive:
         keep = rest_times > 1e-6  # a point at the hand-over itself is the new start
         demo = schemas.CartesianPath(times=np.concatenate([[0.0], rest_times[keep]]),
                                      poses=np.vstack([pose_at, np.asarray(run.tcp_poses[k:])[keep]]))
-        self._splice = Splice(trajectory=run.trajectory, tcp_poses=run.tcp_poses, index=run.index, at_s=float(at_s))
+        self._splice = Splice(trajectory=run.trajectory, tcp_poses=run.tcp_poses, index=run.index, at_s=float(at_s),
+                              lead_s=lead_s)
         return PlanQuery(schemas.PlanRequest(
             kind="avoid", demo=demo, start=q_at, start_pose=pose_at, start_velocity=velocity_at,
             goal=demo.poses[-1], obstacles=list(obstacles.obstacles),

@@ -124,8 +124,11 @@ class MonitorNode:
                 self._planner.submit(self._ask_planner, action.request)
 
     def _ask_planner(self, request: schemas.PlanRequest) -> None:
+        t0 = time.perf_counter()
         try:
             response = self.bus.query(keys.planner_plan(self.bus.prefix), request, schemas.PlanResponse, self.plan_timeout_s)
+            log.info("plan answered in %.1f ms (%.1f ms of planning): %s", (time.perf_counter() - t0) * 1e3,
+                     response.compute_ms, response.status)
         except BusError as e:
             log.warning("planner: %s", e)
             response = None

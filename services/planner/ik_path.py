@@ -72,7 +72,9 @@ def slowed_times(times_s: np.ndarray, scales: np.ndarray, rate_per_s: float = SC
     The factor is the upper envelope of cones of slope ``rate_per_s`` over every step's need, so
     it is 1 wherever no need is near and the speed profile eases into and out of a slow stretch.
     """
-    need = np.maximum(scales, 1.0)
+    # A hair more than the need, so that rounding never leaves a binding step a few ulp above
+    # the limit (the bridge refuses a step above it).
+    need = np.maximum(scales * (1.0 + 1e-9), 1.0)
     t = np.asarray(times_s, dtype=float)
     ahead = np.maximum.accumulate(need + rate_per_s * t) - rate_per_s * t
     behind = np.maximum.accumulate((need - rate_per_s * t)[::-1])[::-1] + rate_per_s * t

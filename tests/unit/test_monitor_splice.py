@@ -119,7 +119,8 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     assert at_trigger.mode == "paused" and 0.0 < at_trigger.trajectory_rate < 1.0
     # The continuation starts on the running path, ahead of the arm, with the path's velocity.
     times, positions = np.asarray(cell.demo.times), np.asarray(cell.demo.positions)
-    splice_at_s = cell.ex._splice.at_s
+    splice_at_s, lead_s = cell.ex._splice.at_s, cell.ex._splice.lead_s
+    assert lead_s == pytest.approx(1.5 * 0.04 + 2 * 0.008)  # before any plan: a loaded machine's guess
     assert splice_at_s > at_trigger.trajectory_time_s
     k = int(np.searchsorted(times, splice_at_s, side="right") - 1)
     np.testing.assert_allclose(request.start, positions[k] + (splice_at_s - times[k]) * (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
@@ -136,9 +137,9 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
         cell.frame()
     handed_over = len(cell.states) - 1
     # The new motion starts within the lead (plus a frame of ticks) of the stop, never at rest.
-    assert (handed_over - trigger) * PERIOD_NS <= (0.06 + FRAME_TICKS * 0.008) * 1e9
+    assert (handed_over - trigger) * PERIOD_NS <= (lead_s + FRAME_TICKS * 0.008) * 1e9
     rates = [s.trajectory_rate for s in cell.states[trigger:handed_over + 1]]
-    assert min(rates) > 0.2
+    assert min(rates) > 0.1
     assert cell.states[-1].trajectory_id == "demo~avoid1" and cell.states[-1].mode == "executing"
     # Joint velocity stays continuous through stop and hand-over: no step beyond the stop limit
     # plus what the recorded demo itself does in a control period.
@@ -152,7 +153,8 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
             break
     assert cell.ex.state == "idle" and cell.states[-1].trajectory_id == "demo~avoid1"
     cell.tick()  # a state is measured at the start of its tick: the last setpoint shows next
-    np.testing.assert_allclose(cell.states[-1].position, positions[-1], atol=1e-9)
+    # (the fake UR coasts a few µrad on servoStop with the last step's speed)
+    np.testing.assert_allclose(cell.states[-1].position, positions[-1], atol=1e-4)
 
 
 def test_a_continuation_the_bridge_refuses_falls_back_to_a_plan_from_rest(world):

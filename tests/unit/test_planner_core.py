@@ -13,6 +13,7 @@ from services.common import collision, kinematics
 from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import load_robot
 from services.common.transforms import pose_to_matrix, quat_angle_rad
+from services.bridge.validation import validate_trajectory
 from services.planner import core, ik_path
 from services.planner.thesis_scenarios import (
     OBSTACLE_ABOVE, OBSTACLE_BELOW, cube_obstacle, load_demo, near_start_goal_scenarios,
@@ -141,6 +142,8 @@ def test_a_fast_demo_is_slowed_just_enough(robot, demo):
     q, t = r.trajectory.positions, r.trajectory.times
     ratio = (np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None] / robot[0].velocity_limit_rad_s).max(axis=1)
     assert ratio.max() == pytest.approx(1.0, abs=1e-6)  # slowed just enough where it must be
+    r.trajectory.id = "fast"
+    validate_trajectory(r.trajectory, robot[0], demo.joints[0])  # and the bridge takes it
     assert t[-1] > fast.times[-1]
     # ... and only there: the slow-down eases in and out (at most ×2 per second of path time),
     # the rest keeps the DMP's timing (its step is the request's dt).
