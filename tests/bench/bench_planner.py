@@ -11,6 +11,13 @@ middle sample, which the gripper runs through. Both planners roll out at dt 0.01
   point obstacle at the cube's centroid, the position part only), learned and rolled out the
   same way; its "full plan" adds the same IK and re-check, so both pipelines do the same work.
 
+The default peer leaves the gripper in the cube, so its smaller detour says nothing; the bench
+also reports movement_primitives with its gain γ raised step by step (×2 from its default,
+untimed search) until its TCP path keeps the tool (gripper and wrist_3 boxes) the planner's
+3 cm from the cube, the criterion our clearance field designs to: the detour a user of that
+library pays for the same tool clearance, found by per-obstacle tuning that ours does not need
+(and whether its IK and whole-arm check then pass).
+
 Quality, for both: TCP clearance from the cube (exact, point to hull), the tool's clearance
 bound from its TCP path (the clearance field's separating-axis bound of the gripper and wrist_3
 boxes, which needs no IK), the exact gripper and whole-arm clearances on the IK'd joints,
@@ -60,7 +67,10 @@ class _PositionOnly:
         return np.zeros(3), np.zeros(3)
 
 
-def _peer_rollout(demo: Demo, obstacle: schemas.Obstacle, n_weights: int) -> np.ndarray:
+PEER_DEFAULT_GAMMA = 1000.0  # CouplingTermObstacleAvoidance3D's default
+
+
+def _peer_rollout(demo: Demo, obstacle: schemas.Obstacle, n_weights: int, gamma: float = PEER_DEFAULT_GAMMA) -> np.ndarray:
     from movement_primitives.dmp import CartesianDMP as PeerDMP
     from movement_primitives.dmp import CouplingTermObstacleAvoidance3D
 
@@ -69,12 +79,13 @@ def _peer_rollout(demo: Demo, obstacle: schemas.Obstacle, n_weights: int) -> np.
     y = np.concatenate([demo.poses[:, :3], demo.poses[:, 6:7], demo.poses[:, 3:6]], axis=1)
     dmp.imitate(demo.times_s, y)
     dmp.configure(start_y=y[0], goal_y=y[-1])
-    _, out = dmp.open_loop(coupling_term=_PositionOnly(CouplingTermObstacleAvoidance3D(np.asarray(obstacle.centroid))))
+    term = CouplingTermObstacleAvoidance3D(np.asarray(obstacle.centroid), gamma=gamma)
+    _, out = dmp.open_loop(coupling_term=_PositionOnly(term))
     return np.concatenate([out[:, :3], out[:, 4:7], out[:, 3:4]], axis=1)
 
 
-def _peer_plan(model, collision_model, demo, obstacle, n_weights):
-    poses = _peer_rollout(demo, obstacle, n_weights)
+def _peer_plan(model, collision_model, demo, obstacle, n_weights, gamma: float = PEER_DEFAULT_GAMMA):
+    poses = _peer_rollout(demo, obstacle, n_weights, gamma)
     times = np.arange(len(poses)) * DT_S
     joints = ik_path.joint_path(model, times, poses, demo.joints[0])
     check = None
@@ -82,6 +93,19 @@ def _peer_plan(model, collision_model, demo, obstacle, n_weights):
         check = collision.check_trajectory(collision_model, joints.positions, [obstacle],
                                            margin_m=core.PlannerParams().clearance_m, exact_clearance=False)
     return poses, joints, check
+
+
+def _peer_tuned_until_clear(model, collision_model, demo, obstacle, n_weights, doublings: int):
+    """The peer's first gain, doubling from its default, whose TCP path keeps the tool (gripper
+    and wrist_3 boxes) the planner's clearance from the cube — the criterion our clearance
+    field designs its detours to, before IK: (gamma, poses, joints, check), or None."""
+    tool = core.tool_boxes(model, collision_model)
+    for k in range(1, doublings + 1):
+        gamma = PEER_DEFAULT_GAMMA * 2.0**k
+        poses = _peer_rollout(demo, obstacle, n_weights, gamma)
+        if tool_clearance(poses, tool, [box_from_obstacle(obstacle)]).min() >= core.PlannerParams().clearance_m:
+            return (gamma, *_peer_plan(model, collision_model, demo, obstacle, n_weights, gamma))
+    return None
 
 
 def _quality(model, collision_model, demo, obstacle, poses, joints) -> dict:
@@ -147,6 +171,22 @@ def run(quick: bool = False) -> dict:
         "n_weights_per_dim": n_weights,
     }
     peers = {"movement_primitives": peer}
+    doublings = 6
+    tuned = _peer_tuned_until_clear(model, collision_model, demo, obstacle, n_weights, doublings)
+    if tuned is None:
+        peers["movement_primitives_tuned"] = {"tool_clear": False,
+                                              "gammas_tried": [PEER_DEFAULT_GAMMA * 2.0**k for k in range(1, doublings + 1)]}
+    else:
+        gamma, poses, joints, check = tuned
+        peers["movement_primitives_tuned"] = {
+            "tool_clear": True, "gamma": gamma,
+            **summary_ms(time_calls_ms(lambda: _peer_plan(model, collision_model, demo, obstacle, n_weights, gamma),
+                                       peer_repeats, warmup=0)),
+            "ik_ok": bool(joints.ok),
+            "ik_message": joints.message,
+            "collides": None if check is None else check.first_hit is not None,
+            **_quality(model, collision_model, demo, obstacle, poses, joints.positions if joints.ok else None),
+        }
     return {
         "area": "planner",
         "demo": DEMO_NAME,

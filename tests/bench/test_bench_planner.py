@@ -17,3 +17,8 @@ def test_bench_planner_reports_ours_and_the_peer():
     assert peer["tool_bound_clearance_m"] < ours["tool_bound_clearance_m"]
     assert peer["tcp_clearance_m"] < ours["tcp_clearance_m"]
     assert result["machine"]["cores"] >= 1
+    # Tuned until its tool clears by 3 cm as well, the peer detours more than ours.
+    tuned = result["peers"]["movement_primitives_tuned"]
+    assert tuned["tool_clear"] and tuned["gamma"] > 1000.0
+    assert tuned["tool_bound_clearance_m"] >= 0.03
+    assert ours["max_deviation_m"] < tuned["max_deviation_m"] and ours["mean_deviation_m"] < tuned["mean_deviation_m"]
