@@ -34,7 +34,7 @@ from services.perception.pipeline import clusters_from_cells, outside_spheres_ma
 from services.perception.tracking import ObstacleTracker
 from tests import synthetic_depth as sd
 
-from .common import machine, speedup, summary_ms
+from .common import machine, speedup, summary_ms, time_interleaved_ms
 
 #: A pose of the real demo pick_and_place_1 (sample 800): the arm reaching over the table.
 ROBOT_Q = np.array([-0.77, -1.83, -1.14, -1.49, 0.77, 9.1])
@@ -126,21 +126,6 @@ def _object_quality(obstacles, camera, depth, labels, object_labels, config: Per
     return {"worst_centroid_error_m": max(centroid_errors), "min_points_inside_hull": min(inside)}
 
 
-def _interleaved_ms(routes: dict, repeats: int, warmup: int = 3) -> dict[str, np.ndarray]:
-    """Time every route once per round, round after round, so that all of them see the same
-    load on a shared machine; ms per call."""
-    for _ in range(warmup):
-        for fn in routes.values():
-            fn()
-    out = {name: np.empty(repeats) for name in routes}
-    for i in range(repeats):
-        for name, fn in routes.items():
-            t0 = time.perf_counter()
-            fn()
-            out[name][i] = (time.perf_counter() - t0) * 1e3
-    return out
-
-
 def _stage_ms(core: PerceptionCore, frame, centers, radii, repeats: int) -> dict:
     """Median ms of our stages, each run back to back (warm caches: they add up to less than
     the interleaved end-to-end figure, where every frame follows an Open3D run)."""
@@ -160,7 +145,7 @@ def _stage_ms(core: PerceptionCore, frame, centers, radii, repeats: int) -> dict
     clusters = stages["cluster_and_hull"]()[0]
     stamps = iter(range(1, 10 * repeats))
     stages["track"] = lambda: tracker.update(clusters, next(stamps))
-    out = {name: float(np.median(_interleaved_ms({name: fn}, repeats)[name])) for name, fn in stages.items()}
+    out = {name: float(np.median(time_interleaved_ms({name: fn}, repeats)[name])) for name, fn in stages.items()}
     out["self_filter"] -= out["deproject_crop_voxelize"]  # robot_free_voxels includes voxelize
     return out
 
@@ -186,10 +171,10 @@ def run(quick: bool = False) -> dict:
         "open3d": lambda: stock_open3d(frame, config, None),
         "open3d+self-filter": lambda: stock_open3d(frame, config, (centers, radii, core.pipeline.self_filter_margin_m)),
     }
-    samples_ms = _interleaved_ms(routes, repeats=n_frames - 3)
+    samples_ms = time_interleaved_ms(routes, repeats=n_frames - 3)
     # Ours alone, frame after frame: the share of the interleaved figure that is cold
     # caches after Open3D's run.
-    back_to_back_ms = _interleaved_ms({"ours": ours}, repeats=n_frames - 3)["ours"]
+    back_to_back_ms = time_interleaved_ms({"ours": ours}, repeats=n_frames - 3)["ours"]
     published = ours()
     result = core.last_result
     robot_share, robot_points = sd.surviving_share(core.pipeline, camera, frame, labels, robot_labels, centers, radii)

@@ -32,6 +32,21 @@ def time_calls_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> np
     return out
 
 
+def time_interleaved_ms(routes: dict[str, Callable[[], object]], repeats: int, warmup: int = 3) -> dict[str, np.ndarray]:
+    """Time every route once per round, round after round, so that all of them see the same
+    load on a shared machine; ms per call, per route."""
+    for _ in range(warmup):
+        for fn in routes.values():
+            fn()
+    out = {name: np.empty(repeats) for name in routes}
+    for i in range(repeats):
+        for name, fn in routes.items():
+            t0 = time.perf_counter()
+            fn()
+            out[name][i] = (time.perf_counter() - t0) * 1e3
+    return out
+
+
 def summary_ms(samples_ms: np.ndarray) -> dict:
     return {
         "median_ms": float(np.median(samples_ms)),
