@@ -97,6 +97,7 @@ class Report:
     avoid_latency_ms: float | None
     halt_after_event_ms: float | None
     duration_s: float
+    avoid_spliced: bool | None = None  # the avoiding motion took over a moving arm (None: none)
     notes: list[str] = field(default_factory=list)
     png: str = ""
 
@@ -112,6 +113,7 @@ class Report:
             f"contacts            {self.contacts}" + (f" ({', '.join(sorted(set(self.contact_links)))})" if self.contacts else ""),
             f"replans             {self.replans}",
             f"reaction latency    stop {ms(self.stop_latency_ms)}, avoiding motion {ms(self.avoid_latency_ms)}"
+            + {None: "", True: " (spliced into the moving arm)", False: " (from rest)"}[self.avoid_spliced]
             + (f", at rest {ms(self.halt_after_event_ms)} after the event" if self.halt_after_event_ms is not None else ""),
             f"monitor states      {' > '.join(self.states)}",
         ]
@@ -332,6 +334,8 @@ class ScenarioRunner:
         while (c := self.contacts.get(timeout_s=0)) is not None:
             contacts.append(c)
         stop_latency = avoid_latency = halt_after = None
+        first_avoid = next((i for i, s in enumerate(executed) if "~avoid" in s.trajectory_id), None)
+        avoid_spliced = None if not first_avoid else bool(np.max(np.abs(executed[first_avoid - 1].velocity)) > 1e-3)
         if ctx.event_ns:
             halted = next((s for s in executed if s.stamp_ns >= ctx.event_ns and s.mode != "executing"
                            and float(np.max(np.abs(s.velocity))) < 1e-3), None)
@@ -347,7 +351,7 @@ class ScenarioRunner:
             scenario=scenario.name, mode=scenario.mode, finished=finished, goal_error_m=goal_error,
             min_clearance_m=min_clearance, contacts=len(contacts), contact_links=[c.robot_link for c in contacts],
             replans=replans, states=states_seen, stop_latency_ms=stop_latency, avoid_latency_ms=avoid_latency,
-            halt_after_event_ms=halt_after,
+            halt_after_event_ms=halt_after, avoid_spliced=avoid_spliced,
             duration_s=duration_s, notes=notes + ctx.notes,
         )
 

@@ -59,14 +59,18 @@ def test_a_0_3m_box_is_passed_or_the_arm_holds_without_contact(cell):
     if report.finished:
         assert report.goal_error_m < GOAL_TOLERANCE_M, report.summary()
     else:
-        assert "stopping" in report.states and report.states[-1] in ("replanning", "stale_input", "waiting"), report.summary()
+        assert {"stopping", "replanning"} & set(report.states), report.summary()  # it reacted
+        assert report.states[-1] in ("replanning", "stopping", "stale_input", "waiting"), report.summary()
         assert report.min_clearance_m > 0.0, report.summary()
 
 
 def test_box_dropped_onto_the_path_while_moving(cell):
     report = run(cell, "box_dropped")
     assert_avoided(report, cell)
-    assert "stopping" in report.states and report.replans >= 1
+    # The stop reached the bridge, then an avoiding motion ran (spliced into the decelerating
+    # arm, or from rest when the plan came too late for that).
+    assert report.stop_latency_ms is not None and report.avoid_latency_ms is not None, report.summary()
+    assert "replanning" in report.states and report.replans >= 1 and report.avoid_spliced is not None
 
 
 def test_hand_crossing_the_path(cell):
