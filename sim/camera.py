@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import multiprocessing
 import multiprocessing.connection
+import os
 import tempfile
 import threading
 import time
@@ -301,8 +302,28 @@ class _SceneRenderer:
         self.world.close()
 
 
+#: Scheduling niceness of the render process (Linux: 0 normal, 19 lowest).
+RENDER_NICENESS = 10
+
+
+def _lower_priority() -> None:
+    """Make the render process take only the CPU the stack (control loop, perception, monitor,
+    planner) leaves: a real D435 computes depth on its own chip. With Linux's autogroup
+    scheduling a process's niceness only counts within its session's group, so the worker
+    leads a session of its own (it still exits when its pipe closes) and sets that group's
+    niceness too."""
+    os.setsid()
+    os.nice(RENDER_NICENESS)
+    try:
+        with open("/proc/self/autogroup", "w") as group:
+            group.write(str(RENDER_NICENESS))
+    except OSError:
+        pass  # no autogroup scheduling here: the process's niceness is what counts
+
+
 def _render_worker(conn: multiprocessing.connection.Connection, world_config: WorldConfig, spec: CameraSpec) -> None:
     """Render process main: answer each snapshot with the depth image's bytes until EOF."""
+    _lower_priority()
     with tempfile.TemporaryDirectory(prefix="swerve_render_") as urdf_dir:
         try:
             renderer = _SceneRenderer(world_config, spec, urdf_dir)

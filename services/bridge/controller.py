@@ -15,7 +15,8 @@ Safety rules as implemented:
   trajectory that was itself validated and is usually refused only for coming too late.
 - A spliced ``execute`` (SCHEMAS.md, Changes 12) is validated against the running path's point
   at the hand-over time instead of the measured joints, and its first step must carry on with
-  the running path's velocity there.
+  the running path's velocity there, or a share of it no smaller than the arm's speed share
+  when it gets there (the follower then walks the new trajectory that much faster).
 - The trajectory belongs to ``command_source`` (default the monitor): ``execute`` and
   ``resume`` are refused while its liveliness token is absent, and an executing or paused
   trajectory is stopped the tick its token disappears.
@@ -61,8 +62,8 @@ class BridgeConfig:
         How long a command waits for the control loop before it is answered with an error.
     splice_velocity_tolerance_rad_s : float
         Largest per-joint difference between a spliced trajectory's first-step velocity and the
-        running path's velocity at the hand-over point (0.1 rad/s: what one 10 ms trajectory
-        step changes at 10 rad/s^2).
+        running path's velocity at the hand-over point, scaled by the best share (0.1 rad/s:
+        what one 10 ms trajectory step changes at 10 rad/s^2).
     """
 
     command_source: str = "monitor"
@@ -226,16 +227,23 @@ class BridgeController:
         q_at, velocity_at = path_point(times, positions, command.splice_at_s)
         trajectory = validate_trajectory(command.trajectory, self.model, q_at, self._limits)
         new_times, new_positions = trajectory.times_s, trajectory.positions_rad
+        speed_share = 1.0
         if len(new_times) > 1:
+            # The new trajectory may start slower along the same direction (its timing slowed
+            # near the start): the follower then walks it faster by the same share.
             first_velocity = (new_positions[1] - new_positions[0]) / new_times[1]
-            jump = np.abs(first_velocity - velocity_at)
+            path_speed_sq = float(velocity_at @ velocity_at)
+            if path_speed_sq > 1e-12:
+                speed_share = float(np.clip(first_velocity @ velocity_at / path_speed_sq, 1e-3, 1.0))
+            jump = np.abs(first_velocity - speed_share * velocity_at)
             j = int(np.argmax(jump))
             if jump[j] > self.config.splice_velocity_tolerance_rad_s:
                 raise ValueError(
                     f"trajectory {trajectory.id!r}: its first step moves {self.model.joint_names[j]} at "
                     f"{first_velocity[j]:.3f} rad/s, the running path at {command.splice_at_s:.3f} s at "
-                    f"{velocity_at[j]:.3f} rad/s (tolerance {self.config.splice_velocity_tolerance_rad_s} rad/s)")
-        self.follower.splice(trajectory, command.splice_at_s)
+                    f"{velocity_at[j]:.3f} rad/s × {speed_share:.2f} (tolerance "
+                    f"{self.config.splice_velocity_tolerance_rad_s} rad/s)")
+        self.follower.splice(trajectory, command.splice_at_s, speed_share)
 
     def _require_source(self, action: str) -> None:
         source = self.config.command_source

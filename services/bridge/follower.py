@@ -151,7 +151,7 @@ class TrajectoryFollower:
         self._s = 0.0
         self._rate = 0.0
         self._target_rate = 0.0
-        self._splice: tuple[ValidatedTrajectory, float] | None = None  # (next trajectory, at s)
+        self._splice: tuple[ValidatedTrajectory, float, float] | None = None  # (next, at s, speed share)
         self.reason = ""
 
     @property
@@ -212,21 +212,29 @@ class TrajectoryFollower:
         self._splice = None
         self.reason = ""
 
-    def splice(self, trajectory: ValidatedTrajectory, at_s: float) -> None:
+    def splice(self, trajectory: ValidatedTrajectory, at_s: float, speed_share: float = 1.0) -> None:
         """Hand over to ``trajectory`` when the running one reaches trajectory time ``at_s``.
 
         The caller has checked that ``trajectory`` starts at the running path's point at
-        ``at_s`` with its velocity there (see the module docstring). Raises ValueError when the
-        follower is not moving along a trajectory, has passed ``at_s``, or comes to rest
-        before it (so an accepted splice is always reached: :func:`coast` is this walk).
+        ``at_s`` with ``speed_share`` (0, 1] of the path's velocity there (see the module
+        docstring); the hand-over divides the rate by it, so the joint velocity carries on.
+        Raises ValueError when the follower is not moving along a trajectory, has passed
+        ``at_s``, comes to rest before it (so an accepted splice is always reached: :func:`coast`
+        is this walk), or would get there faster than ``speed_share`` of the path's speed.
         """
         if not isinstance(trajectory, ValidatedTrajectory):
             raise ValueError(f"the follower executes only validated trajectories, got {type(trajectory).__name__}")
-        self.check_splice_point(at_s)
-        self._splice = (trajectory, float(at_s))
+        if not 0.0 < speed_share <= 1.0:
+            raise ValueError(f"speed_share: expected a share in (0, 1], got {speed_share}")
+        rate_there = self.check_splice_point(at_s)
+        if rate_there > speed_share + 1e-9:
+            raise ValueError(f"cannot splice at {at_s:.3f} s: the arm gets there at {rate_there:.2f} of the path's speed, "
+                             f"the new trajectory starts at {speed_share:.2f} of it")
+        self._splice = (trajectory, float(at_s), float(speed_share))
 
-    def check_splice_point(self, at_s: float) -> None:
-        """Raise ValueError unless the arm, moving along its trajectory, will reach ``at_s``."""
+    def check_splice_point(self, at_s: float) -> float:
+        """The rate at which the arm, moving along its trajectory, will reach ``at_s``; raise
+        ValueError if it will not."""
         if not self.moving:
             raise ValueError(f"cannot splice in mode {self._mode} at rest: send a plain execute")
         running = self._trajectory
@@ -237,6 +245,15 @@ class TrajectoryFollower:
                           self.config, float("inf"))
         if self._target_rate == 0.0 and rest_s < at_s:
             raise ValueError(f"cannot splice at {at_s:.3f} s: the arm comes to rest at {rest_s:.3f} s first")
+        return self._rate_reaching(at_s)
+
+    def _rate_reaching(self, at_s: float) -> float:
+        """The rate of the step that reaches ``at_s`` (the walk of :meth:`step`)."""
+        running = self._trajectory
+        s, rate = self._s, self._rate
+        while s < at_s:
+            s, rate = _rate_step(running.times_s, running.positions_rad, s, rate, self._target_rate, self.config)
+        return rate
 
     def stop(self, reason: str = "") -> None:
         """Pause: decelerate along the path and hold; ``resume`` continues. No-op unless executing.
@@ -316,10 +333,13 @@ class TrajectoryFollower:
 
     def _hand_over(self, s: float) -> np.ndarray:
         """Switch to the spliced trajectory; the time past the hand-over point carries over."""
-        trajectory, at_s = self._splice
+        trajectory, at_s, speed_share = self._splice
         self._splice = None
         self._trajectory = trajectory
-        self._s = min(s - at_s, trajectory.duration_s)
+        # The new trajectory starts at speed_share of the old path's speed: walk it that much
+        # faster (the rate was checked to be at most speed_share when the splice was accepted).
+        self._rate = min(self._rate / speed_share, 1.0)
+        self._s = min((s - at_s) / speed_share, trajectory.duration_s)
         self._mode = "executing"
         self._target_rate = 1.0
         self.reason = ""

@@ -98,8 +98,8 @@ class MonitorConfig:
     splice_lead_max_s : float
         Longest lead: beyond it the arm is nearly at rest and planning at rest costs little.
     splice_min_rate : float
-        Splice only if the arm will still move at least this share of the path's speed there;
-        slower, it is nearly at rest and the plan starts from rest.
+        The hand-over point is no later than where the arm still moves at this share of the
+        path's speed; when that leaves less than ``splice_lead_s``, the plan starts from rest.
     """
 
     trigger_distance_m: float = 0.25
@@ -222,8 +222,9 @@ class Executive:
         self._last_obstacles_stamp = -1
         self._splice: Splice | None = None
         self._plan_asked_ns = 0
-        # Plan round trips seen (s), for the splice lead; the first guess is a loaded machine's.
-        self._plan_round_trips_s: collections.deque = collections.deque([0.04], maxlen=5)
+        # Plan round trips seen (s), for the splice lead; the first guess is a loaded 2-core
+        # machine's (a simulated cell on it plans in 20-60 ms).
+        self._plan_round_trips_s: collections.deque = collections.deque([0.06], maxlen=5)
 
     # ----------------------------------------------------------------------------- requests
 
@@ -525,11 +526,19 @@ class Executive:
         # the state's trajectory time is that of the setpoint sent one period after its stamp.
         since_state_s = max(0.0, (now_ns - js.stamp_ns) * 1e-9 - self.follower.control_period_s)
         s_now, rate_now = coast(times, positions, js.trajectory_time_s, js.trajectory_rate, 1.0, self.follower, since_state_s)
-        lead_s = min(max(1.5 * max(self._plan_round_trips_s) + 2 * self.follower.control_period_s, cfg.splice_lead_s),
-                     cfg.splice_lead_max_s)
-        at_s, rate_at = coast(times, positions, s_now, rate_now, 0.0, self.follower, lead_s)
+        wanted_s = min(max(1.5 * max(self._plan_round_trips_s) + 2 * self.follower.control_period_s, cfg.splice_lead_s),
+                       cfg.splice_lead_max_s)
+        # As far along the predicted stop as wanted, but no later than where the arm still
+        # moves at splice_min_rate: a plan that comes sooner than feared is still in time.
+        at_s, rate_at, lead_s = s_now, rate_now, 0.0
+        period_s = self.follower.control_period_s
+        while lead_s < wanted_s - 1e-9:
+            s_next, rate_next = coast(times, positions, at_s, rate_at, 0.0, self.follower, period_s)
+            if rate_next < cfg.splice_min_rate:
+                break
+            at_s, rate_at, lead_s = s_next, rate_next, lead_s + period_s
         k = int(np.searchsorted(times, at_s, side="right"))  # first point after the hand-over
-        if rate_at < cfg.splice_min_rate or k >= len(times) - 2 or at_s >= times[collision.index]:
+        if lead_s < cfg.splice_lead_s or k >= len(times) - 2 or at_s >= times[collision.index]:
             return None
         q_at, velocity_at = path_point(times, positions, at_s)
         pose_at = kinematics.tcp_poses(self.model, q_at)

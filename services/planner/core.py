@@ -186,13 +186,14 @@ def plan(request: schemas.PlanRequest, robot_model: RobotModel,
 
 
 def warm_up(robot_model: RobotModel, collision_model: RobotCollisionModel) -> schemas.PlanResponse:
-    """Plan once around a cube beside a short straight TCP line from the UR's ready pose, so
-    the first real request is not the one that fills the caches (about 2.5× slower)."""
+    """Plan twice around a cube beside a straight TCP line from the UR's ready pose, sampled
+    like a recorded demo (6 s at 125 Hz), so the first real requests are not the ones that fill
+    the caches and grow the heap (about 2× slower)."""
     ready_q = np.array([0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0])
     start = kinematics.tcp_poses(robot_model, ready_q)
-    times = np.linspace(0.0, 2.0, 101)
+    times = np.linspace(0.0, 6.0, 751)
     poses = np.repeat(start[None], len(times), axis=0)
-    poses[:, 1] -= 0.3 * (3 * (times / 2.0) ** 2 - 2 * (times / 2.0) ** 3)  # from rest to rest
+    poses[:, 1] -= 0.3 * (3 * (times / 6.0) ** 2 - 2 * (times / 6.0) ** 3)  # from rest to rest
     cube_center = start[:3] + np.array([0.0, -0.15, 0.0])
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float) * 0.02 + cube_center
     hull = ConvexHull(corners)
@@ -200,6 +201,7 @@ def warm_up(robot_model: RobotModel, collision_model: RobotCollisionModel) -> sc
                             vertices=corners.astype(np.float32), faces=hull.simplices.astype(np.int32), n_points=8)
     request = schemas.PlanRequest(kind="avoid", demo=schemas.CartesianPath(times=times, poses=poses), start=ready_q,
                                   obstacles=[cube])
+    plan(request, robot_model, collision_model)
     return plan(request, robot_model, collision_model)
 
 

@@ -294,6 +294,23 @@ def test_a_splice_during_the_stop_hands_over_without_a_velocity_jump():
     assert np.abs(np.diff(v, axis=0)).max() / 0.008 <= CONFIG.stop_decel_rad_s2 + 6 * 0.5 + 6 * np.abs(DELTA).max() / 4 + 1e-6
 
 
+def test_a_splice_that_starts_slower_along_the_path_is_taken_at_that_share():
+    cell = Cell()
+    trajectory = ramp()
+    cell.tick(execute(trajectory))
+    cell.run(100)
+    assert cell.tick(command("stop")).ok
+    at_s = cell.states[-1].trajectory_time_s + 0.03
+    slower = spliced(cell, trajectory, at_s)
+    slower.trajectory.times = slower.trajectory.times / 0.8  # same path, 0.8 of the speed
+    ack = cell.tick(slower)
+    assert ack.ok, ack.error
+    handed_over = cell.run_until(lambda s: s.trajectory_id == "avoid")
+    assert handed_over.mode == "executing"
+    v = np.diff(cell.positions()[95:], axis=0) / 0.008
+    assert np.abs(np.diff(v, axis=0)).max() / 0.008 <= CONFIG.stop_decel_rad_s2 + 6 * 0.5 + 6 * np.abs(DELTA).max() / 4 + 1e-6
+
+
 @pytest.mark.parametrize("mutate, message", [
     (lambda c: setattr(c, "splice_from", "other"), "cannot splice onto 'other'"),
     (lambda c: c.trajectory.positions.__setitem__(slice(None), c.trajectory.positions + 0.05), "must start where the arm is"),

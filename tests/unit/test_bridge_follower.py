@@ -219,6 +219,28 @@ def test_splice_hands_over_with_continuous_velocity_and_ramps_to_speed(pause_fir
     assert np.abs(after[-1] - old_q).max() > 0.1
 
 
+def test_a_continuation_starting_slower_is_walked_faster_by_the_same_share():
+    follower = TrajectoryFollower(CONFIG)
+    trajectory = line()
+    follower.start(trajectory)
+    before = run(follower, 50)
+    follower.stop("obstacle ahead")
+    at_s = follower.trajectory_time_s + 0.03
+    bent = continuation(trajectory, at_s)
+    slower = ValidatedTrajectory(id="slower", times_s=bent.times_s / 0.5, positions_rad=bent.positions_rad)
+    rate_there = coast(trajectory.times_s, trajectory.positions_rad, follower.trajectory_time_s, follower.rate, 0.0,
+                       CONFIG, 0.03)[1]
+    assert 0.5 < rate_there < 1.0
+    with pytest.raises(ValueError, match="of the path's speed"):
+        follower.splice(slower, at_s, speed_share=0.5)  # the arm gets there faster than that
+    follower.splice(ValidatedTrajectory(id="slower", times_s=bent.times_s / 0.9, positions_rad=bent.positions_rad),
+                    at_s, speed_share=0.9)
+    after = run(follower, 150)
+    assert follower.trajectory_id == "slower" and follower.rate == pytest.approx(1.0)
+    worst = np.abs(np.diff(velocities(np.vstack([before, after])), axis=0)).max(axis=0) / DT
+    assert np.all(worst <= CONFIG.stop_decel_rad_s2 + 0.41)
+
+
 def test_splice_is_refused_when_passed_or_out_of_reach_and_cancelled_by_stop():
     follower = TrajectoryFollower(CONFIG)
     trajectory = line()

@@ -83,14 +83,14 @@ class BridgeCell:
         actions, self.status = self.ex.step(Inputs(now, self.states[-1], obstacle_set, True, set(ALIVE)))
         self.carry_out(actions)
 
-    def answer(self, request: schemas.PlanRequest, start_at_rest: bool = False) -> None:
+    def answer(self, request: schemas.PlanRequest, kink_rad_s: float = 0.0) -> None:
         """The stand-in planner: the running path onward from the requested start, on the
-        request's own timing (its demo is that path's TCP from the first point after it)."""
+        request's own timing (its demo is that path's TCP from the first point after it);
+        ``kink_rad_s`` shifts the shoulder after the first point so that the first step
+        moves it that much faster than the arm."""
         k = int(np.argmin(np.linalg.norm(self.tcp[:, :3] - request.demo.poses[1, :3], axis=1)))
-        q = np.vstack([request.start, np.asarray(self.demo.positions)[k:]])
         t = np.asarray(request.demo.times, dtype=float)
-        if start_at_rest:
-            t = np.concatenate([[0.0], 0.5 + t[1:]])  # a slow first step: not the arm's speed
+        q = np.vstack([request.start, np.asarray(self.demo.positions)[k:] + np.array([kink_rad_s * t[1], 0, 0, 0, 0, 0])])
         response = schemas.PlanResponse(status="ok", path=schemas.CartesianPath(times=t, poses=kinematics.tcp_poses(self.model, q)),
                                         trajectory=schemas.JointTrajectory(times=t, positions=q), min_clearance_m=0.05)
         self.carry_out(self.ex.on_plan(response, schemas.ObstacleSet(obstacles=self.obstacles), self.states[-1],
@@ -120,7 +120,9 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     # The continuation starts on the running path, ahead of the arm, with the path's velocity.
     times, positions = np.asarray(cell.demo.times), np.asarray(cell.demo.positions)
     splice_at_s, lead_s = cell.ex._splice.at_s, cell.ex._splice.lead_s
-    assert lead_s == pytest.approx(1.5 * 0.04 + 2 * 0.008)  # before any plan: a loaded machine's guess
+    # Before any plan: a loaded machine's guess of 1.5 x 60 ms + 2 periods, cut where the
+    # decelerating arm would fall below 5 % of the path's speed.
+    assert 0.04 <= lead_s <= 1.5 * 0.06 + 2 * 0.008 + 1e-9
     assert splice_at_s > at_trigger.trajectory_time_s
     k = int(np.searchsorted(times, splice_at_s, side="right") - 1)
     np.testing.assert_allclose(request.start, positions[k] + (splice_at_s - times[k]) * (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
@@ -139,7 +141,7 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     # The new motion starts within the lead (plus a frame of ticks) of the stop, never at rest.
     assert (handed_over - trigger) * PERIOD_NS <= (lead_s + FRAME_TICKS * 0.008) * 1e9
     rates = [s.trajectory_rate for s in cell.states[trigger:handed_over + 1]]
-    assert min(rates) > 0.1
+    assert min(rates) >= 0.05  # splice_min_rate
     assert cell.states[-1].trajectory_id == "demo~avoid1" and cell.states[-1].mode == "executing"
     # Joint velocity stays continuous through stop and hand-over: no step beyond the stop limit
     # plus what the recorded demo itself does in a control period.
@@ -163,7 +165,7 @@ def test_a_continuation_the_bridge_refuses_falls_back_to_a_plan_from_rest(world)
     cell.run_until_triggered()
     (request,) = cell.plan_requests
     cell.obstacles = []
-    cell.answer(request, start_at_rest=True)  # its first step does not carry the arm's speed on
+    cell.answer(request, kink_rad_s=0.3)  # its first step does not carry the arm's velocity on
     refused = cell.sent[-1]
     assert refused.splice_at_s is not None and cell.ex.state == "stopping"
     assert cell.ex.run.trajectory.id == "demo" and cell.ex.stats.splices == 0
@@ -221,7 +223,7 @@ def test_the_real_planner_answers_a_box_dropped_ahead_with_a_splice_the_bridge_a
             break
     assert cell.ex.state == "idle" and cell.states[-1].trajectory_id == "demo~avoid1", cell.ex.stats.events
     before_hand_over = [s.trajectory_rate for s in cell.states if s.trajectory_id == "demo" and s.trajectory_time_s > 2.2]
-    assert min(before_hand_over) > 0.2  # it never came to rest
+    assert min(before_hand_over) >= 0.05  # it never came to rest (splice_min_rate)
     executed = np.array([s.position for s in cell.states])
     check = collision.check_trajectory(collision_model, executed, collision.prepare_obstacles(cell.obstacles), margin_m=0.0)
     assert check.first_hit is None and check.min_clearance_m > 0.02
