@@ -236,6 +236,7 @@ def reaction_latency(runs: int) -> dict:
         "avoid_start_median_ms": float(np.median(avoids)) if avoids else None,
         "stop_ms": stops,
         "avoid_start_ms": avoids,
+        "spliced": [r.avoid_spliced for r in reports],  # the avoiding motion took over a moving arm
         "contacts": int(sum(r.contacts for r in reports)),
         "finished": int(sum(r.finished for r in reports)),
     }
