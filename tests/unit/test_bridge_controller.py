@@ -264,14 +264,16 @@ def spliced(cell, trajectory, at_s, bend=np.array([0.0, 0.3, -0.3, 0.0, 0.0, 0.0
     q_at = np.array([np.interp(at_s, times, trajectory.positions[:, j]) for j in range(6)])
     k = int(np.searchsorted(times, at_s, side="right") - 1)
     velocity = (trajectory.positions[k + 1] - trajectory.positions[k]) / (times[k + 1] - times[k])
-    t = np.arange(0.0, 1.0 + 1e-9, 0.01)
-    u = t / 1.0
-    positions = q_at + t[:, None] * velocity * (1 - u[:, None]) ** 2 + (3 * u**2 - 2 * u**3)[:, None] * bend * 0.5
-    return schemas.Command(action="execute", trajectory=schemas.JointTrajectory(id=trajectory_id, times=t, positions=positions),
+    t = np.arange(0.0, 1.0 + 1e-9, 0.01)[:, None]  # 1 s long: t is also the share of it
+    positions = q_at + t * velocity * (1 - t) ** 2 + (3 * t**2 - 2 * t**3) * bend * 0.5
+    return schemas.Command(action="execute", trajectory=schemas.JointTrajectory(id=trajectory_id, times=t[:, 0], positions=positions),
                            splice_from=trajectory.id, splice_at_s=at_s)
 
 
-def test_a_splice_during_the_stop_hands_over_without_a_velocity_jump():
+@pytest.mark.parametrize("speed_share", [1.0, 0.8])
+def test_a_splice_during_the_stop_hands_over_without_a_velocity_jump(speed_share):
+    """A continuation with the path's velocity, or with 0.8 of it along the same direction
+    (the follower then walks it 1/0.8 as fast)."""
     cell = Cell()
     trajectory = ramp()
     cell.tick(execute(trajectory))
@@ -279,35 +281,17 @@ def test_a_splice_during_the_stop_hands_over_without_a_velocity_jump():
     assert cell.tick(command("stop")).ok
     state = cell.states[-1]
     assert state.mode == "paused" and 0.0 < state.trajectory_rate < 1.0
-    at_s = state.trajectory_time_s + 0.04
-    ack = cell.tick(spliced(cell, trajectory, at_s))
+    command_sent = spliced(cell, trajectory, state.trajectory_time_s + 0.03)
+    command_sent.trajectory.times = command_sent.trajectory.times / speed_share
+    ack = cell.tick(command_sent)
     assert ack.ok, ack.error
     assert cell.states[-1].trajectory_id == "ramp" and cell.states[-1].mode == "paused"
-    done = cell.run_until(lambda s: s.trajectory_id == "avoid")
-    assert done.mode == "executing"
+    assert cell.run_until(lambda s: s.trajectory_id == "avoid").mode == "executing"
     cell.run_until(lambda s: s.mode == "idle")
     final = cell.run(1)
-    command_sent = spliced(cell, trajectory, at_s)
     np.testing.assert_allclose(final.position, command_sent.trajectory.positions[-1], atol=1e-9)
     v = np.diff(cell.positions()[100:], axis=0) / 0.008
     # Never faster changes than the stop limit plus the two paths' own accelerations.
-    assert np.abs(np.diff(v, axis=0)).max() / 0.008 <= CONFIG.stop_decel_rad_s2 + 6 * 0.5 + 6 * np.abs(DELTA).max() / 4 + 1e-6
-
-
-def test_a_splice_that_starts_slower_along_the_path_is_taken_at_that_share():
-    cell = Cell()
-    trajectory = ramp()
-    cell.tick(execute(trajectory))
-    cell.run(100)
-    assert cell.tick(command("stop")).ok
-    at_s = cell.states[-1].trajectory_time_s + 0.03
-    slower = spliced(cell, trajectory, at_s)
-    slower.trajectory.times = slower.trajectory.times / 0.8  # same path, 0.8 of the speed
-    ack = cell.tick(slower)
-    assert ack.ok, ack.error
-    handed_over = cell.run_until(lambda s: s.trajectory_id == "avoid")
-    assert handed_over.mode == "executing"
-    v = np.diff(cell.positions()[95:], axis=0) / 0.008
     assert np.abs(np.diff(v, axis=0)).max() / 0.008 <= CONFIG.stop_decel_rad_s2 + 6 * 0.5 + 6 * np.abs(DELTA).max() / 4 + 1e-6
 
 
