@@ -46,6 +46,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
@@ -144,8 +145,9 @@ class CouplingField(Protocol):
 class DetourField(Protocol):
     """Something that plans detours of a Cartesian rollout from its free (uncoupled) path.
 
-    ``detours(times_s (N,), positions (N, 3), quaternions (N, 4))`` returns an object with
-    ``displacements_m`` (K, N, 3) and ``velocities_m_s`` (K, N, 3), best first. Because the
+    ``detours(times_s (N,), positions (N, 3), quaternions (N, 4))`` returns a sized object of
+    K candidates, best first, whose ``candidate(k)`` gives the displacement (N, 3) m and its
+    velocity (N, 3) m/s (see :class:`services.planner.potential_field.Detours`). Because the
     transformation system is linear, adding δ(t) to the free rollout is exactly the rollout
     coupled with ``c = δ̈ + (D/τ) δ̇ + (K/τ²) δ``: a detour is a coupling term computed ahead.
     """
@@ -678,16 +680,16 @@ class CartesianDMP:
         goal_tolerance_rad: float = 1e-3,
         settle_fraction: float = 0.5,
         start_angular_velocity_rad_s: np.ndarray | None = None,
-    ) -> tuple[list[CartesianRollout], object]:
+    ) -> tuple[CandidateRollouts, object]:
         """Like :meth:`rollout`, once per detour ``field`` plans for the free path, in its order
         (best first; empty when it plans none), and the field's detours themselves."""
+        _check_positive(goal_tolerance_m=goal_tolerance_m, goal_tolerance_rad=goal_tolerance_rad)
         free = self._free(start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction,
                           start_angular_velocity_rad_s)
         positions = free.states[:, 0, :3] + free.goal[:3]
         velocities = free.states[:, 1, :3]
         detours = field.detours(free.times_s, positions, free.quaternions)
-        return free.finish(positions + detours.displacements_m, velocities + detours.velocities_m_s,
-                           goal_tolerance_m, goal_tolerance_rad), detours
+        return CandidateRollouts(free, positions, velocities, detours, goal_tolerance_m, goal_tolerance_rad), detours
 
     def _free(self, start_pose, goal_pose, tau_s, dt_s, start_velocity_m_s, settle_fraction,
               start_angular_velocity_rad_s=None) -> _FreeCartesian:
@@ -749,6 +751,30 @@ class _FreeCartesian(_FreeRollout):
                 poses=np.concatenate([candidate_positions[cut], self.quaternions[cut]], axis=1),
                 linear_velocities_m_s=candidate_velocities[cut].copy(), converged=converged))
         return out
+
+
+class CandidateRollouts(Sequence):
+    """The rollouts of a free path's detours (:meth:`CartesianDMP.rollouts`), best first, each
+    built when first asked for: a plan usually converts only the first."""
+
+    def __init__(self, free: _FreeCartesian, positions: np.ndarray, velocities: np.ndarray, detours,
+                 tolerance_m: float, tolerance_rad: float) -> None:
+        self._free, self._positions, self._velocities = free, positions, velocities
+        self._detours, self._tolerances = detours, (tolerance_m, tolerance_rad)
+        self._built: dict[int, CartesianRollout] = {}
+
+    def __len__(self) -> int:
+        return len(self._detours)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        k = range(len(self))[k]            # IndexError out of range; negative from the end
+        if k not in self._built:
+            displacement, velocity = self._detours.candidate(k)
+            self._built[k] = self._free.finish((self._positions + displacement)[None],
+                                               (self._velocities + velocity)[None], *self._tolerances)[0]
+        return self._built[k]
 
 
 def _vector(name: str, value, size: int) -> np.ndarray:

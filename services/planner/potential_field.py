@@ -352,25 +352,53 @@ def tool_clearance(poses: np.ndarray, tool: ToolBoxes, boxes: list[ObstacleBox])
 class Detours:
     """Candidate detours of one free rollout, least detour first (clearance mode).
 
+    Each is δ(t) = A w(t) n: a plateau window w with quintic ramps (:func:`_plateau`), built on
+    the grid by :meth:`candidate` when asked for (a plan usually needs only the first).
+
     Attributes
     ----------
-    displacements_m : (K, N, 3) added to the free rollout's positions; K = 1 with zeros when
-        the free rollout needs none, K = 0 when every candidate was dropped.
-    velocities_m_s : (K, N, 3) their time derivatives.
-    amplitudes_m : (K,) the largest displacement of each.
-    directions : (K, 3) unit direction of each.
+    times_s : (N,) s, the free rollout's grid.
+    amplitudes_m : (K,) the largest displacement of each; K = 1 with 0 when the free rollout
+        needs none, K = 0 when every candidate was dropped.
+    directions : (K, 3) unit direction of each (zeros for the zero detour).
+    plateaus_s : (K, 2) start and end of each plateau.
+    ramps_s : (K, 2) duration of each ramp in and out.
     dropped : why candidates were dropped, e.g. "3 leave the reach" ("" when none was).
     """
 
-    displacements_m: np.ndarray
-    velocities_m_s: np.ndarray
+    times_s: np.ndarray
     amplitudes_m: np.ndarray
     directions: np.ndarray
+    plateaus_s: np.ndarray
+    ramps_s: np.ndarray
     dropped: str = ""
 
     @classmethod
-    def none(cls, n: int) -> Detours:
-        return cls(np.zeros((1, n, 3)), np.zeros((1, n, 3)), np.zeros(1), np.zeros((1, 3)))
+    def none(cls, times_s: np.ndarray) -> Detours:
+        return cls(times_s, np.zeros(1), np.zeros((1, 3)), np.zeros((1, 2)), np.zeros((1, 2)))
+
+    def __len__(self) -> int:
+        return len(self.amplitudes_m)
+
+    def candidate(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Displacement (N, 3) m of candidate k, added to the free rollout's positions, and its
+        time derivative (N, 3) m/s; both exactly zero outside the ramps and the plateau."""
+        n = len(self.times_s)
+        displacement, velocity = np.zeros((n, 3)), np.zeros((n, 3))
+        amplitude = float(self.amplitudes_m[k])
+        if amplitude == 0.0:
+            return displacement, velocity
+        (t_in, t_out), (ramp_in, ramp_out) = self.plateaus_s[k], self.ramps_s[k]
+        # Outside [t_in - ramp_in, t_out + ramp_out] the window and its slope are exactly zero.
+        # (A sample of slack on each side keeps that exact under rounding.)
+        lo, hi = np.searchsorted(self.times_s, [t_in - ramp_in, t_out + ramp_out])
+        lo, hi = max(int(lo) - 1, 0), min(int(hi) + 2, n)
+        window, slope = _plateau(self.times_s[lo:hi], np.array([t_in]), np.array([t_out]),
+                                 np.array([ramp_in]), np.array([ramp_out]))
+        size = amplitude * self.directions[k]
+        np.multiply(window[0, :, None], size, out=displacement[lo:hi])
+        np.multiply(slope[0, :, None], size, out=velocity[lo:hi])
+        return displacement, velocity
 
 
 def _smoothstep(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -434,7 +462,7 @@ class ClearanceField:
         times_s = np.asarray(times_s, dtype=float)
         n = len(times_s)
         if not self.boxes or n < 2:
-            return Detours.none(n)
+            return Detours.none(times_s)
         dt = float(times_s[1] - times_s[0])
         stride = max(1, int(round(p.sample_period_s / dt)))
         samples = np.arange(0, n + stride - 1, stride)
@@ -452,7 +480,7 @@ class ClearanceField:
         margin = np.minimum(p.margin_m, np.where(needed, ends, gap - _SLACK_M))
         met = np.flatnonzero(needed)
         if not len(met):
-            return Detours.none(n)
+            return Detours.none(times_s)
         chord = at[min(met[-1] + 1, len(at) - 1)] - at[max(met[0] - 1, 0)]
         directions = _normal_directions(chord, int(p.directions))
         entry, leave = self._intervals(bounds, centres, margin, directions)
@@ -471,9 +499,8 @@ class ClearanceField:
         ok = np.logical_and.reduce(list(keep.values()))
         dropped = "" if ok.all() else ", ".join(f"{int(np.sum(~k))} {why}" for why, k in keep.items() if not k.all())
         order = np.flatnonzero(ok)[np.argsort(amplitude[ok], kind="stable")]
-        window, slope = _plateau(times_s, t_in[order], t_out[order], ramp_in[order], ramp_out[order])
-        size = amplitude[order, None, None] * directions[order, None, :]
-        return Detours(size * window[..., None], size * slope[..., None], amplitude[order], directions[order], dropped)
+        return Detours(times_s, amplitude[order], directions[order], np.stack([t_in[order], t_out[order]], axis=1),
+                       np.stack([ramp_in[order], ramp_out[order]], axis=1), dropped)
 
     def _intervals(self, bounds, centres: np.ndarray, margin: np.ndarray,
                    directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
