@@ -39,6 +39,7 @@ import fcl
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
+from services.common import kinematics
 from services.common.link_geometry import RobotCollisionModel, fcl_bvh, fcl_convex, fcl_transform
 
 # Face planes must hold every vertex within this (m) for the given faces to count as the hull.
@@ -219,28 +220,31 @@ def prepare_trajectory(collision_model: RobotCollisionModel,
         raise ValueError(f"positions must have shape (N >= 1, 6), got {positions.shape}")
     if not np.all(np.isfinite(positions)):
         raise ValueError("positions contain NaN or inf")
-    link2base = collision_model.link_transforms(positions)
-    centers = collision_model.sphere_centers_from_transforms(link2base)
+    link2base, columns = kinematics.link_transforms(collision_model.model, positions, columns=True)
+    # Sphere-major and component-major (S, 3, N): every reduction over a link's spheres runs over
+    # the leading axis and every step along the trajectory over contiguous rows.
+    by_sphere = collision_model.sphere_centers_from_columns(columns)
     radii = collision_model.sphere_radii
     n, n_links = link2base.shape[:2]
     # A point x of sphere s moves by at most |Δc_s| + |R' - R| r_s between waypoints, and
     # |R' - R|₂ = 2 sin(θ/2) = sqrt(3 - trace(R'ᵀ R)) for the relative rotation angle θ.
-    R = link2base[:, :, :3, :3]
-    chord = np.sqrt(np.maximum(3.0 - np.einsum("nlij,nlij->nl", R[1:], R[:-1]), 0.0))
-    # Sphere-major copy: reductions over a link's spheres then run over the leading axis, where
-    # numpy is several times faster than over the middle one (or with reduceat).
-    by_sphere = np.ascontiguousarray(centers.transpose(1, 0, 2))            # (S, N, 3)
-    moved = np.diff(by_sphere, axis=1)
-    # einsum + sqrt: the same norm as np.linalg.norm(moved, axis=2), several times faster here
-    centre_step = np.sqrt(np.einsum("snk,snk->sn", moved, moved))          # (S, N - 1)
-    box_min = np.empty((n, n_links, 3))
-    box_max = np.empty((n, n_links, 3))
-    link_step = np.empty((n - 1, n_links))
+    R = columns[:, :3]                                                       # (L, 3, 3, N)
+    chord = np.sqrt(np.maximum(3.0 - np.einsum("lijn,lijn->ln", R[..., 1:], R[..., :-1]), 0.0))
+    moved = np.diff(by_sphere, axis=2)
+    # einsum + sqrt: the same norm as np.linalg.norm(moved, axis=1), several times faster here
+    centre_step = np.sqrt(np.einsum("skn,skn->sn", moved, moved))          # (S, N - 1)
+    box_min = np.empty((n_links, 3, n))
+    box_max = np.empty((n_links, 3, n))
+    link_step = np.empty((n_links, n - 1))
     for link, spheres in enumerate(collision_model.link_sphere_slices):
         link_centers, link_radii = by_sphere[spheres], radii[spheres, None]
-        box_min[:, link] = np.min(link_centers - link_radii[..., None], axis=0)
-        box_max[:, link] = np.max(link_centers + link_radii[..., None], axis=0)
-        link_step[:, link] = np.max(centre_step[spheres] + link_radii * chord[:, link], axis=0)
+        np.min(link_centers - link_radii[..., None], axis=0, out=box_min[link])
+        np.max(link_centers + link_radii[..., None], axis=0, out=box_max[link])
+        np.max(centre_step[spheres] + link_radii * chord[link], axis=0, out=link_step[link])
+    box_min = np.ascontiguousarray(box_min.transpose(2, 0, 1))             # (N, L, 3)
+    box_max = np.ascontiguousarray(box_max.transpose(2, 0, 1))
+    centers = np.ascontiguousarray(by_sphere.transpose(2, 0, 1))            # (N, S, 3)
+    link_step = link_step.T
     arc = np.zeros((n, n_links))
     np.cumsum(link_step, axis=0, out=arc[1:])
     block_min = _per_block(box_min, np.minimum)

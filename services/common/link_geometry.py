@@ -134,6 +134,15 @@ class RobotCollisionModel:
             out[:, spheres] = rows.reshape(n, 3, -1).transpose(0, 2, 1)
         return out
 
+    def sphere_centers_from_columns(self, link_columns: np.ndarray) -> np.ndarray:
+        """Sphere centres, sphere-major, from link frames in column layout
+        (``kinematics.link_transforms(..., columns=True)``): (L, 4, 3, N) → (S_total, 3, N) m."""
+        n = link_columns.shape[3]
+        out = np.empty((len(self.sphere_radii), 3, n))
+        for link, (spheres, centers) in enumerate(zip(self.link_sphere_slices, self._homogeneous_centers)):
+            np.matmul(centers.T, link_columns[link].reshape(4, 3 * n), out=out[spheres].reshape(-1, 3 * n))
+        return out
+
     def fcl_geometries(self) -> list:
         """One shared ``fcl.Convex`` per link (its padded hull, link frame)."""
         return list(self._fcl_geometries)
