@@ -67,6 +67,8 @@ MODES = ("clearance", "thesis")
 # where no detour is needed), it is relaxed to that less this (m): the free path itself then
 # lies outside every interval.
 _SLACK_M = 1e-3
+# Shortcuts that skip work by a bound keep this much (m) on the safe side of it, against rounding.
+_ROUNDING_M = 1e-9
 
 
 @dataclass(frozen=True)
@@ -312,6 +314,35 @@ def _separating_axes(centres: np.ndarray, axes: np.ndarray, half_extents: np.nda
     return unit_axes, offset, reach
 
 
+def _face_bounds(centres: np.ndarray, axes: np.ndarray, half_extents: np.ndarray,
+                 box: ObstacleBox) -> tuple[np.ndarray, np.ndarray]:
+    """The first three of the separating axes (the obstacle box's face normals) of tool boxes
+    at every step: centres (M, J, 3), axes (M, J, 3, 3), half_extents (J, 3) → the centre
+    offsets (3, M, J) in the obstacle's frame and the reaches (3, M, J) along its axes
+    (component-major, as :func:`_separating_axes`)."""
+    local = ((centres - box.center) @ box.box2base).transpose(2, 0, 1)
+    tool = np.abs(np.matmul(box.box2base.T, axes))          # (M, J, 3 obstacle axis, 3 tool axis)
+    reach = (tool @ half_extents[:, :, None])[..., 0].transpose(2, 0, 1) + box.half_extents[:, None, None]
+    return local, reach
+
+
+def _face_slab_meets(local: np.ndarray, width: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """(M,) whether moving the tool along some direction by some positive displacement enters
+    every face slab |local + r s| < width at once, for some tool box: local, width (3, M, J),
+    steps (K, 3) the directions in the obstacle's frame. Conservative by _ROUNDING_M."""
+    inverse = np.where(steps == 0.0, 1e-300, steps)
+    np.reciprocal(inverse, out=inverse)
+    first = last = None
+    for axis in range(3):       # per axis: (K, M·J) rows, not a short innermost axis
+        centre = np.multiply.outer(inverse[:, axis], -local[axis].ravel())
+        half_width = np.multiply.outer(np.abs(inverse[:, axis]), width[axis].ravel())
+        low, high = centre - half_width, centre + half_width
+        first = low if first is None else np.maximum(first, low, out=first)
+        last = high if last is None else np.minimum(last, high, out=last)
+    meets = (first < last + _ROUNDING_M) & (last > -_ROUNDING_M)
+    return meets.reshape(len(steps), *local.shape[1:]).any(axis=(0, 2))
+
+
 def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Dot products over the leading (component) axis of 3: a (3, ...), b (3, ...) → (...)."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -470,20 +501,29 @@ class ClearanceField:
         at = positions[samples]
         rotations = quat_to_matrix(quaternions[samples])
         centres, axes = self.tool.placed(at, rotations)
-        bounds = [_tool_bounds(self.tool, centres, axes, b) for b in self.boxes]
-        gap = np.min([(np.abs(offset) - reach).max(axis=0).min(axis=0) for _, offset, reach in bounds], axis=0)
+        faces = [_face_bounds(centres, axes, self.tool.half_extents, b) for b in self.boxes]
+        # The obstacles' face axes alone bound the gap from below: where that bound leaves the
+        # full margin the gap's value changes nothing below (no detour needed, margin_m asked),
+        # so the 16 axes are computed only elsewhere, and at the ends, which the margin uses.
+        lower = np.min([(np.abs(local) - reach).max(axis=0).min(axis=1) for local, reach in faces], axis=0)
+        near = np.flatnonzero(lower < p.margin_m + _SLACK_M + _ROUNDING_M)
+        near = np.union1d(near, [0, len(at) - 1])
+        gap = np.min([(np.abs(offset) - reach).max(axis=0).min(axis=0)
+                      for _, offset, reach in (_tool_bounds(self.tool, centres[near], axes[near], b)
+                                               for b in self.boxes)], axis=0)
         # The detour gives the full margin where the free path's bound is below the required
         # clearance; elsewhere it only must not make the bound worse. Near the start and the goal
         # it asks no more than they leave, so that neither needs a detour at once.
-        ends = np.minimum(gap[0] + _norm(at - at[0]), gap[-1] + _norm(at - at[-1])) - _SLACK_M
+        ends = np.minimum(gap[0] + _norm(at[near] - at[0]), gap[-1] + _norm(at[near] - at[-1])) - _SLACK_M
         needed = gap < np.minimum(self.required_m, ends)
-        margin = np.minimum(p.margin_m, np.where(needed, ends, gap - _SLACK_M))
-        met = np.flatnonzero(needed)
+        margin = np.full(len(at), p.margin_m)
+        margin[near] = np.minimum(p.margin_m, np.where(needed, ends, gap - _SLACK_M))
+        met = near[np.flatnonzero(needed)]
         if not len(met):
             return Detours.none(times_s)
         chord = at[min(met[-1] + 1, len(at) - 1)] - at[max(met[0] - 1, 0)]
         directions = _normal_directions(chord, int(p.directions))
-        entry, leave = self._intervals(bounds, centres, margin, directions)
+        entry, leave = self._intervals(faces, centres, axes, margin, directions)
         t = times_s[samples]
         amplitude, t_in, t_out, ramp_in, ramp_out, fitted = _fit_profiles(
             t, entry, leave, met[0], met[-1], p, float(times_s[-1]))
@@ -502,38 +542,44 @@ class ClearanceField:
         return Detours(times_s, amplitude[order], directions[order], np.stack([t_in[order], t_out[order]], axis=1),
                        np.stack([ramp_in[order], ramp_out[order]], axis=1), dropped)
 
-    def _intervals(self, bounds, centres: np.ndarray, margin: np.ndarray,
+    def _intervals(self, faces, centres: np.ndarray, axes: np.ndarray, margin: np.ndarray,
                    directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Displacements (entry, leave) along each direction (K, 3) that bring the tool within
         the margin (M,) of each obstacle at each sample: (K, M, B·J) for B obstacles and J tool
-        boxes (centres (M, J, 3)), entry ≥ leave where none does.
+        boxes (centres (M, J, 3), axes (M, J, 3, 3); faces: :func:`_face_bounds` per obstacle),
+        entry ≥ leave where none does.
 
         Only samples where some direction's ray of length max_detour_m from some tool box passes
         within the two boxes' circumradii plus √3 margin of the obstacle (a sphere that contains
-        the margin-inflated polytope of their separating axes) are computed; the rest have none.
+        the margin-inflated polytope of their separating axes), and where the obstacle's three
+        face axes alone leave an interval at a positive displacement (the 16 axes' interval lies
+        inside theirs), are computed; the rest have none the profile fit could meet.
         """
         k, (m, j) = len(directions), centres.shape[:2]
         entry = np.full((k, m, len(self.boxes) * j), np.inf)
         leave = np.full_like(entry, -np.inf)
         tool_radius = _norm(self.tool.half_extents)
-        for b, ((unit_axes, offset, reach), box) in enumerate(zip(bounds, self.boxes)):
+        for b, ((local, face_reach), box) in enumerate(zip(faces, self.boxes)):
             towards_box = box.center - centres                                     # (M, J, 3)
             projected = towards_box @ directions.T                                  # (M, J, K)
             along = np.clip(projected, 0.0, self.params.max_detour_m)
             miss = np.sum(towards_box ** 2, axis=2)[..., None] - along * (2.0 * projected - along)
             radius = _norm(box.half_extents) + tool_radius + math.sqrt(3.0) * margin[:, None]
-            rows = np.flatnonzero((miss <= (radius * radius)[..., None]).any(axis=(1, 2)))
+            in_sphere = (miss <= (radius * radius)[..., None]).any(axis=(1, 2))
+            in_faces = _face_slab_meets(local, face_reach + margin[:, None], directions @ box.box2base)
+            rows = np.flatnonzero(in_sphere & in_faces)
             if not len(rows):
                 continue
+            unit_axes, offset, reach = _tool_bounds(self.tool, centres[rows], axes[rows], box)
             # Along direction n, axis l sees the tool at offset + r (n·l): within the margin while
             # |offset + r (n·l)| < reach + margin, i.e. r in centre ± half_width.
             # (In place where it can: these are the planner's largest arrays.)
-            step = ((directions @ box.box2base) @ unit_axes[..., rows].reshape(3, -1)).reshape(k, _AXES, j, len(rows))
+            step = ((directions @ box.box2base) @ unit_axes.reshape(3, -1)).reshape(k, _AXES, j, len(rows))
             step[step == 0.0] = 1e-300     # parallel to an axis: ±huge, never NaN
             np.reciprocal(step, out=step)
-            centre = step * -offset[..., rows]
+            centre = step * -offset
             half_width = np.abs(step, out=step)
-            half_width *= reach[..., rows] + margin[rows]
+            half_width *= reach + margin[rows]
             pairs = slice(b * j, (b + 1) * j)
             entry[:, rows, pairs] = np.subtract(centre, half_width).max(axis=1).transpose(0, 2, 1)
             leave[:, rows, pairs] = np.add(centre, half_width, out=centre).min(axis=1).transpose(0, 2, 1)
@@ -595,12 +641,15 @@ def _fit_profiles(t: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: in
     meets = (entry < leave) & (leave > 0.0)
     columns = np.flatnonzero(meets.any(axis=(0, 2)))
     entry, leave, meets, tc = entry[:, columns], leave[:, columns], meets[:, columns], t[columns]
-    # The plateau's own amplitude first: past every interval it runs into over first .. last.
+    # The plateau's own amplitude first: past every interval it runs into over first .. last
+    # (on (K, columns · pairs) rows: reductions over one contiguous axis are the fast ones).
     span = meets & ((columns >= a[0]) & (columns <= b[0]))[None, :, None]
+    span_entry = np.where(span, entry, np.inf).reshape(k, -1)
+    span_leave = leave.reshape(k, -1)
     amplitude = np.full(k, 1e-9)
     for _ in range(_FIT_PASSES):
-        crossed = span & (entry < amplitude[:, None, None])
-        raised = np.maximum(amplitude, np.where(crossed, leave, 0.0).max(axis=(1, 2), initial=0.0))
+        crossed = span_entry < amplitude[:, None]
+        raised = np.maximum(amplitude, np.where(crossed, span_leave, 0.0).max(axis=1, initial=0.0))
         if np.array_equal(raised, amplitude):
             break
         amplitude = raised
@@ -617,7 +666,7 @@ def _fit_profiles(t: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: in
             break
         lowest_entry = np.where(inside, entry, np.inf).min(axis=2)
         on = (columns >= a[:, None]) & (columns <= b[:, None])
-        raised = np.where(inside & on[..., None], leave, 0.0).max(axis=(1, 2), initial=0.0)
+        raised = np.where(inside & on[..., None], leave, 0.0).reshape(k, -1).max(axis=1, initial=0.0)
         # After the plateau: every sample the falling ramp runs into, passed below its interval
         # by a steeper ramp, or, where that is too steep, covered by the plateau.
         after = bad & (columns > b[:, None])
