@@ -97,7 +97,7 @@ class TrajectoryGeometry:
     ----------
     positions : (N, 6) rad.
     link2base : (N, L, 4, 4) base_link ← link frames.
-    sphere_centers : (N, S, 3) m, base_link.
+    sphere_centers : (N, S, 3) m, base_link (a strided view of sphere-major storage).
     link_box_min, link_box_max : (N, L, 3) m, box of each link's covering spheres.
     block_box_min, block_box_max : (ceil(N / _BLOCK), L, 3) m, the same over blocks of
         _BLOCK consecutive waypoints.
@@ -243,7 +243,7 @@ def prepare_trajectory(collision_model: RobotCollisionModel,
         np.max(centre_step[spheres] + link_radii * chord[link], axis=0, out=link_step[link])
     box_min = np.ascontiguousarray(box_min.transpose(2, 0, 1))             # (N, L, 3)
     box_max = np.ascontiguousarray(box_max.transpose(2, 0, 1))
-    centers = np.ascontiguousarray(by_sphere.transpose(2, 0, 1))            # (N, S, 3)
+    centers = by_sphere.transpose(2, 0, 1)            # (N, S, 3), a view: the check gathers a few
     link_step = link_step.T
     arc = np.zeros((n, n_links))
     np.cumsum(link_step, axis=0, out=arc[1:])
@@ -496,10 +496,7 @@ class _Check:
         row_starts = np.cumsum(counts) - counts
         spheres = (self.first_sphere[triples[row_triple, 1]]
                    + np.arange(len(row_triple)) - row_starts[row_triple])
-        # np.take on flat indices: several times faster than fancy indexing here.
-        n_spheres = len(self.model.sphere_radii)
-        centers = np.take(self.trajectory.sphere_centers.reshape(-1, 3),
-                          (self.start + triples[row_triple, 0]) * n_spheres + spheres, axis=0)
+        centers = self.trajectory.sphere_centers[self.start + triples[row_triple, 0], spheres]
         row_obstacle = triples[row_triple, 2]
         box_distance = _box_gap(centers, centers, np.take(self.obstacle_min, row_obstacle, axis=0),
                                 np.take(self.obstacle_max, row_obstacle, axis=0))

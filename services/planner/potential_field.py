@@ -527,15 +527,19 @@ class ClearanceField:
         t = times_s[samples]
         amplitude, t_in, t_out, ramp_in, ramp_out, fitted = _fit_profiles(
             t, entry, leave, met[0], met[-1], p, float(times_s[-1]))
-        shift = amplitude[:, None, None] * _plateau(t, t_in, t_out, ramp_in, ramp_out)[0][..., None] \
+        # Outside every candidate's ramps and plateau the shift is zero, where the table and
+        # reach tests pass: they run on that stretch only (a sample of slack each side).
+        lo, hi = np.searchsorted(t, [np.min(t_in - ramp_in), np.max(t_out + ramp_out)])
+        moving = slice(max(int(lo) - 1, 0), int(hi) + 2)
+        shift = amplitude[:, None, None] * _plateau(t[moving], t_in, t_out, ramp_in, ramp_out)[0][..., None] \
             * directions[:, None, :]
         keep = {"have no conflict-free profile": fitted,
                 "need more than max_detour_m": amplitude <= p.max_detour_m,
                 "have no room to leave the start": ramp_in >= dt,
                 "have no room to return to the goal": ramp_out >= dt,
-                "go below the table": self._above_floor(centres, axes, shift)}
+                "go below the table": self._above_floor(centres[moving], axes[moving], shift)}
         if self.reach is not None:
-            keep["leave the reach"] = self._within_reach(at, rotations, shift)
+            keep["leave the reach"] = self._within_reach(at[moving], rotations[moving], shift)
         ok = np.logical_and.reduce(list(keep.values()))
         dropped = "" if ok.all() else ", ".join(f"{int(np.sum(~k))} {why}" for why, k in keep.items() if not k.all())
         order = np.flatnonzero(ok)[np.argsort(amplitude[ok], kind="stable")]
