@@ -101,8 +101,11 @@ class TrajectoryGeometry:
     link_box_min, link_box_max : (N, L, 3) m, box of each link's covering spheres.
     block_box_min, block_box_max : (ceil(N / _BLOCK), L, 3) m, the same over blocks of
         _BLOCK consecutive waypoints.
+    link_columns : (L, 4, 3, N) the link frames in column layout (kinematics.link_transforms).
+    sphere_radii : (S,) m; link_sphere_slices : each link's spheres (RobotCollisionModel).
     link_arc_m : (N, L) m, cumulative bound of how far any point of each link has moved along
-        the trajectory (``arc[j] - arc[i]`` bounds the displacement between waypoints i < j).
+        the trajectory (``arc[j] - arc[i]`` bounds the displacement between waypoints i < j);
+        computed on first use: only the narrow phase's conservative advancement needs it.
     """
 
     positions: np.ndarray
@@ -112,7 +115,29 @@ class TrajectoryGeometry:
     link_box_max: np.ndarray
     block_box_min: np.ndarray
     block_box_max: np.ndarray
-    link_arc_m: np.ndarray
+    link_columns: np.ndarray
+    sphere_radii: np.ndarray
+    link_sphere_slices: tuple
+
+    @functools.cached_property
+    def link_arc_m(self) -> np.ndarray:
+        n, n_links = self.link2base.shape[:2]
+        by_sphere = self.sphere_centers.transpose(1, 2, 0)                     # (S, 3, N)
+        # A point x of sphere s moves by at most |Δc_s| + |R' - R| r_s between waypoints, and
+        # |R' - R|₂ = 2 sin(θ/2) = sqrt(3 - trace(R'ᵀ R)) for the relative rotation angle θ.
+        R = self.link_columns[:, :3]                                             # (L, 3, 3, N)
+        chord = np.sqrt(np.maximum(3.0 - np.einsum("lijn,lijn->ln", R[..., 1:], R[..., :-1]), 0.0))
+        moved = np.diff(by_sphere, axis=2)
+        # einsum + sqrt: the same norm as np.linalg.norm(moved, axis=1), several times faster here
+        centre_step = np.sqrt(np.einsum("skn,skn->sn", moved, moved))          # (S, N - 1)
+        link_step = np.empty((n_links, n - 1))
+        for link, spheres in enumerate(self.link_sphere_slices):
+            link_radii = self.sphere_radii[spheres, None]
+            np.max(centre_step[spheres] + link_radii * chord[link], axis=0, out=link_step[link])
+        arc = np.zeros((n, n_links))
+        np.cumsum(link_step.T, axis=0, out=arc[1:])
+        arc.setflags(write=False)
+        return arc
 
 
 @dataclass
@@ -226,31 +251,17 @@ def prepare_trajectory(collision_model: RobotCollisionModel,
     by_sphere = collision_model.sphere_centers_from_columns(columns)
     radii = collision_model.sphere_radii
     n, n_links = link2base.shape[:2]
-    # A point x of sphere s moves by at most |Δc_s| + |R' - R| r_s between waypoints, and
-    # |R' - R|₂ = 2 sin(θ/2) = sqrt(3 - trace(R'ᵀ R)) for the relative rotation angle θ.
-    R = columns[:, :3]                                                       # (L, 3, 3, N)
-    chord = np.sqrt(np.maximum(3.0 - np.einsum("lijn,lijn->ln", R[..., 1:], R[..., :-1]), 0.0))
-    moved = np.diff(by_sphere, axis=2)
-    # einsum + sqrt: the same norm as np.linalg.norm(moved, axis=1), several times faster here
-    centre_step = np.sqrt(np.einsum("skn,skn->sn", moved, moved))          # (S, N - 1)
     box_min = np.empty((n_links, 3, n))
     box_max = np.empty((n_links, 3, n))
-    link_step = np.empty((n_links, n - 1))
     for link, spheres in enumerate(collision_model.link_sphere_slices):
-        link_centers, link_radii = by_sphere[spheres], radii[spheres, None]
-        np.min(link_centers - link_radii[..., None], axis=0, out=box_min[link])
-        np.max(link_centers + link_radii[..., None], axis=0, out=box_max[link])
-        np.max(centre_step[spheres] + link_radii * chord[link], axis=0, out=link_step[link])
+        link_centers, link_radii = by_sphere[spheres], radii[spheres, None, None]
+        np.min(link_centers - link_radii, axis=0, out=box_min[link])
+        np.max(link_centers + link_radii, axis=0, out=box_max[link])
     box_min = np.ascontiguousarray(box_min.transpose(2, 0, 1))             # (N, L, 3)
     box_max = np.ascontiguousarray(box_max.transpose(2, 0, 1))
-    centers = by_sphere.transpose(2, 0, 1)            # (N, S, 3), a view: the check gathers a few
-    link_step = link_step.T
-    arc = np.zeros((n, n_links))
-    np.cumsum(link_step, axis=0, out=arc[1:])
-    block_min = _per_block(box_min, np.minimum)
-    block_max = _per_block(box_max, np.maximum)
-    return TrajectoryGeometry(positions, link2base, centers, box_min, box_max, block_min,
-                              block_max, arc)
+    return TrajectoryGeometry(positions, link2base, by_sphere.transpose(2, 0, 1), box_min, box_max,
+                              _per_block(box_min, np.minimum), _per_block(box_max, np.maximum), columns,
+                              radii, collision_model.link_sphere_slices)
 
 
 def _per_block(values: np.ndarray, reduce: np.ufunc) -> np.ndarray:
@@ -354,13 +365,13 @@ class _Check:
         self.obstacles = obstacles
         self.links = links
         self.start = start
+        self.stop = stop
         self.margin_m = margin_m
         shape = (stop - start, len(links), len(obstacles))
         self.exact = np.full(shape, np.nan)         # fcl signed distance where computed
         self.refined = np.zeros(shape, dtype=bool)  # sphere bound done
         self.witness = {}
         self.narrow_count = 0
-        self.arc = trajectory.link_arc_m[start:stop][:, links]
         slices = [collision_model.link_sphere_slices[l] for l in links]
         self.sphere_count = np.array([s.stop - s.start for s in slices])
         self.first_sphere = np.array([s.start for s in slices])
@@ -382,6 +393,11 @@ class _Check:
         self._request = fcl.DistanceRequest(enable_nearest_points=True,
                                             enable_signed_distance=True)
         self._mesh_request = fcl.DistanceRequest(enable_nearest_points=True)
+
+    @functools.cached_property
+    def arc(self) -> np.ndarray:
+        """(W, Lc) the trajectory's link_arc_m over the checked waypoints and links (first use)."""
+        return self.trajectory.link_arc_m[self.start:self.stop][:, self.links]
 
     def run(self, stop_at_first: bool, exact_clearance: bool) -> CheckResult:
         n_waypoints, _, n_obstacles = self.exact.shape
