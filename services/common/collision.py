@@ -96,7 +96,8 @@ class TrajectoryGeometry:
     Attributes
     ----------
     positions : (N, 6) rad.
-    link2base : (N, L, 4, 4) base_link ← link frames.
+    link2base : (N, L, 4, 4) base_link ← link frames (computed on first use: the narrow phase
+        and the monitor's distance along the path read a few).
     sphere_centers : (N, S, 3) m, base_link (a strided view of sphere-major storage).
     link_box_min, link_box_max : (N, L, 3) m, box of each link's covering spheres.
     block_box_min, block_box_max : (ceil(N / _BLOCK), L, 3) m, the same over blocks of
@@ -109,7 +110,6 @@ class TrajectoryGeometry:
     """
 
     positions: np.ndarray
-    link2base: np.ndarray
     sphere_centers: np.ndarray
     link_box_min: np.ndarray
     link_box_max: np.ndarray
@@ -120,8 +120,12 @@ class TrajectoryGeometry:
     link_sphere_slices: tuple
 
     @functools.cached_property
+    def link2base(self) -> np.ndarray:
+        return kinematics.columns_to_transforms(self.link_columns)
+
+    @functools.cached_property
     def link_arc_m(self) -> np.ndarray:
-        n, n_links = self.link2base.shape[:2]
+        n_links, n = len(self.link_columns), len(self.positions)
         by_sphere = self.sphere_centers.transpose(1, 2, 0)                     # (S, 3, N)
         # A point x of sphere s moves by at most |Δc_s| + |R' - R| r_s between waypoints, and
         # |R' - R|₂ = 2 sin(θ/2) = sqrt(3 - trace(R'ᵀ R)) for the relative rotation angle θ.
@@ -245,12 +249,12 @@ def prepare_trajectory(collision_model: RobotCollisionModel,
         raise ValueError(f"positions must have shape (N >= 1, 6), got {positions.shape}")
     if not np.all(np.isfinite(positions)):
         raise ValueError("positions contain NaN or inf")
-    link2base, columns = kinematics.link_transforms(collision_model.model, positions, columns=True)
+    columns = kinematics.link_columns(collision_model.model, positions)
     # Sphere-major and component-major (S, 3, N): every reduction over a link's spheres runs over
     # the leading axis and every step along the trajectory over contiguous rows.
     by_sphere = collision_model.sphere_centers_from_columns(columns)
     radii = collision_model.sphere_radii
-    n, n_links = link2base.shape[:2]
+    n_links, n = len(columns), len(positions)
     box_min = np.empty((n_links, 3, n))
     box_max = np.empty((n_links, 3, n))
     for link, spheres in enumerate(collision_model.link_sphere_slices):
@@ -259,7 +263,7 @@ def prepare_trajectory(collision_model: RobotCollisionModel,
         np.max(link_centers + link_radii, axis=0, out=box_max[link])
     box_min = np.ascontiguousarray(box_min.transpose(2, 0, 1))             # (N, L, 3)
     box_max = np.ascontiguousarray(box_max.transpose(2, 0, 1))
-    return TrajectoryGeometry(positions, link2base, by_sphere.transpose(2, 0, 1), box_min, box_max,
+    return TrajectoryGeometry(positions, by_sphere.transpose(2, 0, 1), box_min, box_max,
                               _per_block(box_min, np.minimum), _per_block(box_max, np.maximum), columns,
                               radii, collision_model.link_sphere_slices)
 

@@ -260,34 +260,42 @@ def tcp_poses(model: RobotModel, q: np.ndarray) -> np.ndarray:
     return matrix_to_pose(tcp_transforms(model, q))
 
 
-def link_transforms(model: RobotModel, q: np.ndarray, columns: bool = False):
+def link_transforms(model: RobotModel, q: np.ndarray) -> np.ndarray:
     """base_link → link frame of every collision link.
 
     Parameters
     ----------
     model : RobotModel
     q : (N, 6) joint positions, rad ((6,) gives (L, 4, 4)).
-    columns : also return the same frames in column layout.
 
     Returns
     -------
     (N, L, 4, 4) in the order of ``model.collision_link_names``: base_link (identity), the six
-    moving links, then the gripper box centre frame when a gripper is fitted. With
-    ``columns``: a pair of that and (L, 4, 3, N), per link the columns x, y, z and the origin
-    of the rotation rows, each over the N configurations (contiguous rows, for callers that
-    transform points at every configuration).
+    moving links, then the gripper box centre frame when a gripper is fitted.
     """
+    out = columns_to_transforms(link_columns(model, q))
+    return out[0] if np.ndim(q) == 1 else out
+
+
+def link_columns(model: RobotModel, q: np.ndarray) -> np.ndarray:
+    """The frames of :func:`link_transforms` in column layout: q (N, 6) or (6,) rad →
+    (L, 4, 3, N), per link the columns x, y, z and the origin of the rotation rows, each over
+    the N configurations (contiguous rows, for callers that transform points at every
+    configuration)."""
     chain = _chain(model)
-    q_t, single = _as_configurations(q)
+    q_t, _ = _as_configurations(q)
     n = q_t.shape[1]
     frames = np.empty((len(model.collision_link_names), 4, 3, n))
     frames[0] = np.eye(4)[:, :3, None]
     frames[1:7] = _joint_frames(chain, q_t)
     if chain.wrist_32gripper is not None:
         frames[7] = _times(frames[6], chain.wrist_32gripper)
-    out = _to_matrices(frames)
-    out = out[0] if single else out
-    return (out, frames) if columns else out
+    return frames
+
+
+def columns_to_transforms(columns: np.ndarray) -> np.ndarray:
+    """Column layout (..., 4, 3, N) (:func:`link_columns`) → homogeneous (N, ..., 4, 4)."""
+    return _to_matrices(columns)
 
 
 # --------------------------------------------------------------------------- analytic IK
