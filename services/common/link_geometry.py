@@ -136,7 +136,7 @@ class RobotCollisionModel:
 
     def sphere_centers_from_columns(self, link_columns: np.ndarray) -> np.ndarray:
         """Sphere centres, sphere-major, from link frames in column layout
-        (``kinematics.link_transforms(..., columns=True)``): (L, 4, 3, N) → (S_total, 3, N) m."""
+        (``kinematics.link_columns``): (L, 4, 3, N) → (S_total, 3, N) m."""
         n = link_columns.shape[3]
         out = np.empty((len(self.sphere_radii), 3, n))
         for link, (spheres, centers) in enumerate(zip(self.link_sphere_slices, self._homogeneous_centers)):
