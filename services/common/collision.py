@@ -376,9 +376,8 @@ class _Check:
         self.refined = np.zeros(shape, dtype=bool)  # sphere bound done
         self.witness = {}
         self.narrow_count = 0
-        slices = [collision_model.link_sphere_slices[l] for l in links]
-        self.sphere_count = np.array([s.stop - s.start for s in slices])
-        self.first_sphere = np.array([s.start for s in slices])
+        first_sphere, sphere_count = _sphere_spans(collision_model)
+        self.sphere_count, self.first_sphere = sphere_count[links], first_sphere[links]
         self.first_block = start // _BLOCK
         last_block = (stop - 1) // _BLOCK + 1
         if obstacles:
@@ -658,6 +657,16 @@ class _Check:
                 ))
         hits.sort(key=lambda h: h.distance_m)
         return hits
+
+
+@functools.lru_cache(maxsize=16)
+def _sphere_spans(collision_model: RobotCollisionModel) -> tuple[np.ndarray, np.ndarray]:
+    """First sphere and number of spheres of every link, (L,) each (cached per model, read-only)."""
+    slices = collision_model.link_sphere_slices
+    spans = np.array([s.start for s in slices]), np.array([s.stop - s.start for s in slices])
+    for a in spans:
+        a.setflags(write=False)
+    return spans
 
 
 def _link_planes(collision_model: RobotCollisionModel) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -506,8 +506,9 @@ class ClearanceField:
         # full margin the gap's value changes nothing below (no detour needed, margin_m asked),
         # so the 16 axes are computed only elsewhere, and at the ends, which the margin uses.
         lower = np.min([(np.abs(local) - reach).max(axis=0).min(axis=1) for local, reach in faces], axis=0)
-        near = np.flatnonzero(lower < p.margin_m + _SLACK_M + _ROUNDING_M)
-        near = np.union1d(near, [0, len(at) - 1])
+        close = lower < p.margin_m + _SLACK_M + _ROUNDING_M
+        close[[0, -1]] = True
+        near = np.flatnonzero(close)
         gap = np.min([(np.abs(offset) - reach).max(axis=0).min(axis=0)
                       for _, offset, reach in (_tool_bounds(self.tool, centres[near], axes[near], b)
                                                for b in self.boxes)], axis=0)
