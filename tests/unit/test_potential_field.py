@@ -254,3 +254,28 @@ def test_clearance_field_handles_two_obstacles_at_once(demo):
         assert out.converged
         for box in boxes:
             assert tool_clearance(out.poses, tool, [box]).min() >= 0.03
+
+
+def test_candidates_are_built_on_demand_and_move_the_free_path_only_within_their_ramps(demo):
+    """The candidate rollouts are a sequence (len, index from either end, slices, IndexError);
+    each is the free rollout plus its detour, which is exactly zero outside its ramps and
+    plateau."""
+    d, tool, _ = demo
+    tau = float(d.times_s[-1])
+    dmp = CartesianDMP.learn(d.times_s, d.poses, DMPParams(stiffness=(3.0 * tau) ** 2))
+    free = dmp.rollout(d.poses[0], d.poses[-1], tau, 0.01)
+    rollouts, detours = _detours(d, tool, [ObstacleBox.axis_aligned(OBSTACLE_BELOW, [0.1] * 3)])
+    assert len(rollouts) == len(detours) >= 2
+    assert rollouts[-1] is rollouts[len(rollouts) - 1] and [r.times_s[-1] for r in rollouts[:2]] == \
+        [rollouts[0].times_s[-1], rollouts[1].times_s[-1]]
+    with pytest.raises(IndexError):
+        rollouts[len(rollouts)]
+    for k in range(len(detours)):
+        displacement, velocity = detours.candidate(k)
+        (t_in, t_out), (ramp_in, ramp_out) = detours.plateaus_s[k], detours.ramps_s[k]
+        outside = (detours.times_s < t_in - ramp_in) | (detours.times_s > t_out + ramp_out)
+        assert outside.any() and not displacement[outside].any() and not velocity[outside].any()
+        assert np.linalg.norm(displacement, axis=1).max() == pytest.approx(detours.amplitudes_m[k], rel=1e-9)
+        n = min(len(free.times_s), len(rollouts[k].times_s))
+        moved = rollouts[k].poses[:n, :3] - free.poses[:n, :3]
+        assert np.abs(moved - displacement[:n]).max() < 1e-12
