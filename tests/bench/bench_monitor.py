@@ -239,6 +239,7 @@ def reaction_latency(runs: int) -> dict:
         "spliced": [r.avoid_spliced for r in reports],  # the avoiding motion took over a moving arm
         "contacts": int(sum(r.contacts for r in reports)),
         "finished": int(sum(r.finished for r in reports)),
+        "unfinished_states": [r.states for r in reports if not r.finished],  # what held them
     }
 
 
