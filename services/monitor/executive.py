@@ -522,10 +522,11 @@ class Executive:
             return None
         times = np.asarray(run.trajectory.times, dtype=float)
         positions = np.asarray(run.trajectory.positions, dtype=float)
-        # The arm keeps going until the stop reaches the bridge (about now), then decelerates;
-        # the state's trajectory time is that of the setpoint sent one period after its stamp.
-        since_state_s = max(0.0, (now_ns - js.stamp_ns) * 1e-9 - self.follower.control_period_s)
-        s_now, rate_now = coast(times, positions, js.trajectory_time_s, js.trajectory_rate, 1.0, self.follower, since_state_s)
+        # Predicted as if the stop took effect right after this state: the earliest it can, so
+        # the arm never comes to rest short of the hand-over point (a later stop only brings
+        # the arm there sooner). The state's stamp is the bridge's clock (the simulator's runs
+        # behind the wall clock when it lags), so it is not compared with now.
+        s_now, rate_now = js.trajectory_time_s, js.trajectory_rate
         wanted_s = min(max(1.5 * max(self._plan_round_trips_s) + 2 * self.follower.control_period_s, cfg.splice_lead_s),
                        cfg.splice_lead_max_s)
         # As far along the predicted stop as wanted, but no later than where the arm still
