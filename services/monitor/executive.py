@@ -373,7 +373,7 @@ class Executive:
                 self.state = "stopping"
                 self._log_event(inputs.now_ns, f"tool collision ahead ({collision.link}, obstacle {collision.obstacle_id}, {collision.distance_along_path_m:.3f} m): replan")
                 stop = self._stop(f"collision ahead: {collision.link}")
-                query = self._splice_query(inputs.now_ns, run, js, obstacles, collision)
+                query = self._splice_query(run, js, obstacles, collision)
                 if query is None:
                     return [stop]
                 self.state = "replanning"
@@ -512,7 +512,7 @@ class Executive:
             goal=poses[-1], obstacles=list(obstacles.obstacles),
         )
 
-    def _splice_query(self, now_ns: int, run: Run, js: schemas.JointState, obstacles: schemas.ObstacleSet,
+    def _splice_query(self, run: Run, js: schemas.JointState, obstacles: schemas.ObstacleSet,
                       collision: checks.PathCollision) -> PlanQuery | None:
         """A plan request for the continuation of the moving arm, or None when the arm must
         come to rest first (see the module docstring)."""
