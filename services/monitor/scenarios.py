@@ -113,8 +113,8 @@ class Report:
             f"contacts            {self.contacts}" + (f" ({', '.join(sorted(set(self.contact_links)))})" if self.contacts else ""),
             f"replans             {self.replans}",
             f"reaction latency    stop {ms(self.stop_latency_ms)}, avoiding motion {ms(self.avoid_latency_ms)}"
-            + {None: "", True: " (spliced into the moving arm)", False: " (from rest)"}[self.avoid_spliced]
             + (f", at rest {ms(self.halt_after_event_ms)} after the event" if self.halt_after_event_ms is not None else ""),
+            f"avoiding motion     {({None: 'none', True: 'spliced into the moving arm', False: 'from rest'})[self.avoid_spliced]}",
             f"monitor states      {' > '.join(self.states)}",
         ]
         lines += [f"note                {n}" for n in self.notes]
