@@ -12,13 +12,14 @@ Decisions (ARCHITECTURE.md §4, issue 7):
   the inputs are back; the arm resumes on its own only in mode ``avoid``.
 - ``avoid``: the tool or gripper will collide within ``trigger_distance_m`` of path travel →
   stop at once and, while the arm decelerates along its path, ask for an avoiding plan that
-  leaves the path ``splice_lead_s`` ahead on the predicted stop (with the path's velocity
-  there), re-check it against the newest obstacles and splice it in (the bridge hands over
-  when the arm gets there, SCHEMAS.md Changes 12). When that cannot work (the arm is nearly at
-  rest, the collision comes before the hand-over point, the plan fails or comes too late) it
-  replans at rest from the measured pose instead. Either way the answer is re-checked and
-  executed (``avoiding``); obstacles that keep moving trigger further replans. Another link will collide → stop and wait; resume once the rest of
-  the path has been clear for ``clear_frames_to_resume`` frames. The goal covered →
+  leaves the path further along the predicted stop (as far as the plan round trips seen need,
+  with the path's velocity there), re-check it against the newest obstacles and splice it in
+  (the bridge hands over when the arm gets there, SCHEMAS.md Changes 12). When that cannot
+  work (the arm is nearly at rest, the collision comes before the hand-over point, the plan
+  fails or comes too late) it replans at rest from the measured pose instead. Either way the
+  answer is re-checked and executed (``avoiding``); obstacles that keep moving trigger further
+  replans. Another link will collide → stop and wait; resume once the rest of the path has
+  been clear for ``clear_frames_to_resume`` frames. The goal covered →
   ``target_blocked``, wait, resume when uncovered.
 - ``safe_stop``: ``motion_detected`` → stop; resume only on a ``resume`` command.
 - Stopping is the safe reaction, so it follows the first ``debounce_frames`` detections
@@ -187,7 +188,7 @@ class Stats:
     """Counters the demo and the benchmark report."""
 
     replans: int = 0
-    splices: int = 0  # replans spliced into the moving arm (the rest started at rest)
+    splices: int = 0  # of the replans, those sent as a continuation of the moving arm
     failed_plans: int = 0
     stops: int = 0
     resumes: int = 0
@@ -492,8 +493,9 @@ class Executive:
             return [BridgeCommand(schemas.Command(action="execute", trajectory=trajectory, reason="monitor: avoidance"))]
         self._splice = splice  # until the bridge hands over (or refuses)
         self.stats.splices += 1
-        self._log_event(now_ns, f"splicing avoidance {trajectory.id} at {splice.at_s:.3f} s of {splice.trajectory.id} "
-                                f"({len(trajectory.times)} points, clearance {response.min_clearance_m})")
+        self._log_event(now_ns, f"splicing avoidance {trajectory.id} at {splice.at_s:.3f} s of {splice.trajectory.id}, "
+                                f"{splice.lead_s * 1e3:.0f} ms into the stop ({len(trajectory.times)} points, "
+                                f"clearance {response.min_clearance_m})")
         return [BridgeCommand(schemas.Command(action="execute", trajectory=trajectory, reason="monitor: avoidance",
                                               splice_from=splice.trajectory.id, splice_at_s=splice.at_s))]
 
@@ -514,8 +516,8 @@ class Executive:
 
     def _splice_query(self, run: Run, js: schemas.JointState, obstacles: schemas.ObstacleSet,
                       collision: checks.PathCollision) -> PlanQuery | None:
-        """A plan request for the continuation of the moving arm, or None when the arm must
-        come to rest first (see the module docstring)."""
+        """A plan request for the continuation of the moving arm (the splice it is for is kept
+        in ``_splice``), or None when the arm must come to rest first (module docstring)."""
         cfg = self.config
         if (cfg.splice_lead_s is None or js.mode != "executing" or js.trajectory_id != run.trajectory.id
                 or js.trajectory_time_s is None or js.trajectory_rate is None):

@@ -185,6 +185,16 @@ def plan(request: schemas.PlanRequest, robot_model: RobotModel,
     return job.run(t0)
 
 
+def cube_obstacle(center, size_m: float, obstacle_id: int = 1) -> schemas.Obstacle:
+    """A cube of edge size_m centred at center (3,), as perception would report it."""
+    c = np.asarray(center, dtype=float)
+    h = 0.5 * size_m
+    vertices = c + np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
+    faces = ConvexHull(vertices).simplices
+    return schemas.Obstacle(id=obstacle_id, centroid=c, aabb_min=c - h, aabb_max=c + h,
+                            vertices=vertices.astype("<f4"), faces=faces.astype("<i4"), n_points=8)
+
+
 def warm_up(robot_model: RobotModel, collision_model: RobotCollisionModel) -> schemas.PlanResponse:
     """Plan twice around a cube beside a straight TCP line from the UR's ready pose, sampled
     like a recorded demo (6 s at 125 Hz), so the first real requests are not the ones that fill
@@ -194,11 +204,7 @@ def warm_up(robot_model: RobotModel, collision_model: RobotCollisionModel) -> sc
     times = np.linspace(0.0, 6.0, 751)
     poses = np.repeat(start[None], len(times), axis=0)
     poses[:, 1] -= 0.3 * (3 * (times / 6.0) ** 2 - 2 * (times / 6.0) ** 3)  # from rest to rest
-    cube_center = start[:3] + np.array([0.0, -0.15, 0.0])
-    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float) * 0.02 + cube_center
-    hull = ConvexHull(corners)
-    cube = schemas.Obstacle(id=0, centroid=cube_center, aabb_min=corners.min(axis=0), aabb_max=corners.max(axis=0),
-                            vertices=corners.astype(np.float32), faces=hull.simplices.astype(np.int32), n_points=8)
+    cube = cube_obstacle(start[:3] + np.array([0.0, -0.15, 0.0]), 0.04, obstacle_id=0)
     request = schemas.PlanRequest(kind="avoid", demo=schemas.CartesianPath(times=times, poses=poses), start=ready_q,
                                   obstacles=[cube])
     plan(request, robot_model, collision_model)
@@ -422,12 +428,10 @@ class _JointPlan(_Plan):
         if len(outside):
             return _reply("unreachable", f"{len(outside)} points outside the joint limits at indices "
                                          f"{outside[:10].tolist()}", t0, ik_failures=int(len(outside)))
-        scales = ik_path.step_scales(self.model, rollout.times_s, q, self.start_q, p.speed_fraction)
-        worst = int(np.argmax(scales))
-        if scales[worst] > p.max_time_scale:
-            return _reply("unreachable", f"joint step {worst} needs the plan slowed ×{scales[worst]:.1f} "
+        times, scale, worst = ik_path.limited_times(self.model, rollout.times_s, q, self.start_q, p.speed_fraction)
+        if scale > p.max_time_scale:
+            return _reply("unreachable", f"joint step {worst} needs the plan slowed ×{scale:.1f} "
                                          f"(at most ×{p.max_time_scale:g})", t0)
-        times = ik_path.slowed_times(rollout.times_s, scales)
         hit, clearance = self.recheck(q)
         if hit is not None:
             return _reply("collision", "the joint-space plan collides: " + _hit_message(hit, f"at waypoint {hit.index}"), t0)

@@ -82,6 +82,15 @@ def slowed_times(times_s: np.ndarray, scales: np.ndarray, rate_per_s: float = SC
     return t[0] + np.concatenate([[0.0], np.cumsum(np.diff(t) * factor[1:])])
 
 
+def limited_times(model: RobotModel, times_s: np.ndarray, positions: np.ndarray, start_q: np.ndarray,
+                  speed_fraction: float = 1.0) -> tuple[np.ndarray, float, int]:
+    """The path's times slowed where a joint would be too fast (:func:`step_scales`,
+    :func:`slowed_times`), the largest slow-down a step needs and that step's index."""
+    scales = step_scales(model, times_s, positions, start_q, speed_fraction)
+    worst = int(np.argmax(scales))
+    return slowed_times(times_s, scales), float(scales[worst]), worst
+
+
 def joint_path(model: RobotModel, times_s: np.ndarray, poses: np.ndarray, start_q: np.ndarray,
                speed_fraction: float = 1.0, max_time_scale: float = 4.0) -> JointPath:
     """IK of a TCP path from the measured joints, timed within the joint speed limits.
@@ -104,12 +113,10 @@ def joint_path(model: RobotModel, times_s: np.ndarray, poses: np.ndarray, start_
     if len(ik.unreachable_indices):
         return JointPath(times_s, ik.positions, 1.0, False, ik.unreachable_indices,
                          ik.message)
-    scales = step_scales(model, times_s, ik.positions, np.asarray(start_q, float), speed_fraction)
-    worst = int(np.argmax(scales))
-    if scales[worst] > max_time_scale:
+    times, scale, worst = limited_times(model, times_s, ik.positions, np.asarray(start_q, float), speed_fraction)
+    if scale > max_time_scale:
         return JointPath(times_s, ik.positions, 1.0, False, np.zeros(0, dtype=int),
-                         f"joint step {worst} needs the path slowed ×{scales[worst]:.1f} to stay within "
+                         f"joint step {worst} needs the path slowed ×{scale:.1f} to stay within "
                          f"{speed_fraction:.0%} of the joint speed limits (at most ×{max_time_scale:g} "
                          "accepted): a jump in the IK branch")
-    return JointPath(slowed_times(times_s, scales), ik.positions, max(float(scales[worst]), 1.0), True,
-                     np.zeros(0, dtype=int), "")
+    return JointPath(times, ik.positions, max(scale, 1.0), True, np.zeros(0, dtype=int), "")

@@ -38,7 +38,6 @@ from pathlib import Path
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.spatial import ConvexHull
 
 import schemas
 from services.common import collision, kinematics
@@ -46,6 +45,7 @@ from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import RobotModel, load_robot
 from services.common.transforms import quat_angle_rad
 from services.planner import core
+from services.planner.core import cube_obstacle
 from services.planner.dmp import CartesianDMP
 from services.planner.potential_field import (
     TCP_POINT, ClearanceField, FieldParams, ObstacleBox, ThesisField, ToolBoxes, tool_clearance,
@@ -101,16 +101,6 @@ def load_demo(name: str, model: RobotModel, idle_speed_m_s: float = 0.005, pad_s
     last = np.searchsorted(times, times[moving[-1]] + pad_s, side="right")
     sl = slice(first, last)
     return Demo(name, times[sl] - times[first], joints[sl], poses[sl])
-
-
-def cube_obstacle(center, size_m: float, obstacle_id: int = 1) -> schemas.Obstacle:
-    """A cube of edge size_m centred at center (3,), as perception would report it."""
-    c = np.asarray(center, dtype=float)
-    h = 0.5 * size_m
-    vertices = c + np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
-    faces = ConvexHull(vertices).simplices
-    return schemas.Obstacle(id=obstacle_id, centroid=c, aabb_min=c - h, aabb_max=c + h,
-                            vertices=vertices.astype("<f4"), faces=faces.astype("<i4"), n_points=8)
 
 
 def reference_demo() -> tuple[np.ndarray, np.ndarray]:

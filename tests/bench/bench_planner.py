@@ -35,9 +35,10 @@ from services.common import collision
 from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import GRIPPER_LINK_NAME, load_robot
 from services.planner import core, ik_path
+from services.planner.core import cube_obstacle
 from services.planner.dmp import CartesianDMP, basis_count
 from services.planner.potential_field import ClearanceField, box_from_obstacle, tool_clearance
-from services.planner.thesis_scenarios import Demo, cube_obstacle, deviation_from, load_demo
+from services.planner.thesis_scenarios import Demo, deviation_from, load_demo
 
 from .common import machine, speedup, summary_ms, time_calls_ms
 

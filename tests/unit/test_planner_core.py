@@ -15,8 +15,9 @@ from services.common.robot_model import load_robot
 from services.common.transforms import pose_to_matrix, quat_angle_rad
 from services.bridge.validation import validate_trajectory
 from services.planner import core, ik_path
+from services.planner.core import cube_obstacle
 from services.planner.thesis_scenarios import (
-    OBSTACLE_ABOVE, OBSTACLE_BELOW, cube_obstacle, load_demo, near_start_goal_scenarios,
+    OBSTACLE_ABOVE, OBSTACLE_BELOW, load_demo, near_start_goal_scenarios,
 )
 
 

@@ -13,13 +13,13 @@ import schemas
 from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import load_robot
 from services.common.transforms import quat_to_matrix
-from services.planner.core import arm_reach, tool_boxes
+from services.planner.core import arm_reach, cube_obstacle, tool_boxes
 from services.planner.dmp import CartesianDMP, DMPParams
 from services.planner.potential_field import (
     TCP_POINT, ClearanceField, FieldParams, ObstacleBox, ThesisField, ToolBoxes, box_from_obstacle, tool_clearance,
 )
 from services.planner.thesis_scenarios import (
-    CUBE_SIZES_M, OBSTACLE_ABOVE, OBSTACLE_BELOW, cube_obstacle, deviation_from, load_demo, reference_demo,
+    CUBE_SIZES_M, OBSTACLE_ABOVE, OBSTACLE_BELOW, deviation_from, load_demo, reference_demo,
 )
 
 DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # tool pointing down
