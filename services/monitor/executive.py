@@ -82,9 +82,10 @@ class MonitorConfig:
         It must stay below the planner's clearance (3 cm): an avoiding path that passes at
         the planner's clearance must not count as colliding again.
     perception_max_age_ms : float
-        Obstacle sets older than this (by their depth frame's stamp) are stale.
+        Obstacle sets older than this (their depth frame's stamp against the robot's clock,
+        :meth:`Inputs.robot_now_ns`) are stale.
     state_max_age_ms : float
-        Joint states older than this are stale.
+        A joint state that arrived longer ago than this is stale.
     progress_window : int
         How many points ahead of the last index the progress search looks.
     replan_retry_s : float
@@ -158,6 +159,25 @@ class Inputs:
     obstacles: schemas.ObstacleSet | None
     new_obstacles: bool  # the obstacle set arrived since the last step
     alive: set[str]
+    # Wall clock when joint_state arrived; None: at its stamp (bridge and monitor share a clock).
+    state_received_ns: int | None = None
+
+    def state_age_ns(self) -> int:
+        """How long ago the newest joint state arrived (0 without one)."""
+        js = self.joint_state
+        if js is None:
+            return 0
+        return self.now_ns - (js.stamp_ns if self.state_received_ns is None else self.state_received_ns)
+
+    def robot_now_ns(self) -> int:
+        """The robot's clock now: the newest joint state's stamp plus the time since it arrived.
+
+        Obstacle sets carry the stamp of their depth frame, taken on the clock of the cell
+        (a simulator's clock runs behind the wall clock whenever it cannot keep up), so their
+        age is measured on that clock, not on the monitor's.
+        """
+        js = self.joint_state
+        return self.now_ns if js is None else js.stamp_ns + self.state_age_ns()
 
 
 @dataclass
@@ -278,7 +298,7 @@ class Executive:
         obstacles = inputs.obstacles
         perception_age_ms = None
         if obstacles is not None:
-            perception_age_ms = (inputs.now_ns - obstacles.source_stamp_ns) * 1e-6
+            perception_age_ms = (inputs.robot_now_ns() - obstacles.source_stamp_ns) * 1e-6
         if run is not None and js is not None:
             run.index = self._progress(run, js)
             actions += self._decide(inputs, run, js, obstacles, perception_age_ms)
@@ -310,7 +330,7 @@ class Executive:
                 stale.append("no obstacle set yet")
             elif perception_age_ms > cfg.perception_max_age_ms:
                 stale.append(f"obstacles {perception_age_ms:.0f} ms old")
-        state_age_ms = (inputs.now_ns - js.stamp_ns) * 1e-6
+        state_age_ms = inputs.state_age_ns() * 1e-6
         if state_age_ms > cfg.state_max_age_ms:
             stale.append(f"joint state {state_age_ms:.0f} ms old")
         if stale:

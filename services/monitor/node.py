@@ -57,7 +57,8 @@ class MonitorNode:
         self.wake = threading.Event()
         self.inbox: Inbox = Inbox("monitor loop", self.wake)
         p = bus.prefix
-        self.states = bus.subscribe_latest(keys.robot_state(p), schemas.JointState, on_message=self._poke)
+        self.states = bus.subscribe_latest(keys.robot_state(p), schemas.JointState, on_message=self._on_state)
+        self._state_arrival: tuple[schemas.JointState, int] | None = None  # the newest state, when it came
         self.obstacles = bus.subscribe_latest(keys.scene_obstacles(p), schemas.ObstacleSet, on_message=self._poke)
         self.alive = bus.watch_alive()
         self.status = bus.publisher(keys.monitor_status(p))
@@ -72,6 +73,10 @@ class MonitorNode:
         self._plan_answers: queue.Queue = queue.Queue()
 
     def _poke(self, _msg) -> None:
+        self.wake.set()
+
+    def _on_state(self, state: schemas.JointState) -> None:
+        self._state_arrival = (state, time.time_ns())  # one assignment: the loop reads a matching pair
         self.wake.set()
 
     def run(self, stop: threading.Event) -> None:
@@ -101,13 +106,13 @@ class MonitorNode:
             response = self._plan_answers.get_nowait()
             self._carry_out(ex.on_plan(response, self.obstacles.latest(), self.states.latest(), time.time_ns()))
         # Read the inputs after the blocking work above, so their ages are measured fairly.
-        js = self.states.latest()
+        js, state_received_ns = self._state_arrival or (None, None)
         obstacles = self.obstacles.latest()
         new = obstacles is not None and obstacles.seq != self._last_obstacle_seq
         if new:
             self._last_obstacle_seq = obstacles.seq
         inputs = Inputs(now_ns=time.time_ns(), joint_state=js, obstacles=obstacles, new_obstacles=new,
-                        alive=self.alive.alive_services())
+                        alive=self.alive.alive_services(), state_received_ns=state_received_ns)
         actions, status = ex.step(inputs)
         self._carry_out(actions)
         now = time.time_ns()

@@ -44,6 +44,8 @@ class Cell:
         self.motion = False
         self.obstacle_seq = 0
         self.alive = set(ALIVE)
+        self.cell_clock_lag_ns = 0  # how far the cell's clock (stamps) runs behind the monitor's
+        self.state_delay_ns = 0  # how long ago the newest joint state arrived
         ack, actions = executive.start(schemas.ExecuteRequest(trajectory=self.demo, mode=mode), self.state(), self.now)
         assert ack.ok, ack.error
         self.apply(actions)
@@ -52,7 +54,7 @@ class Cell:
         traj = self.trajectory
         q = traj.positions[self.index] if traj is not None else self.demo.positions[0]
         velocity = np.full(6, 0.2) if self.mode == "executing" else np.zeros(6)
-        return schemas.JointState(stamp_ns=self.now, position=q, velocity=velocity, tcp_pose=kinematics.tcp_poses(self.model, q),
+        return schemas.JointState(stamp_ns=self.now - self.cell_clock_lag_ns - self.state_delay_ns, position=q, velocity=velocity, tcp_pose=kinematics.tcp_poses(self.model, q),
                                   mode=self.mode, trajectory_id=traj.id if traj is not None else "",
                                   trajectory_index=self.index if traj is not None else -1)
 
@@ -82,9 +84,11 @@ class Cell:
                 self.mode = "idle"
         if new_frame:
             self.obstacle_seq += 1
-        obstacle_set = schemas.ObstacleSet(seq=self.obstacle_seq, source_stamp_ns=self.now - int(age_ms * 1e6),
+        cell_now_ns = self.now - self.cell_clock_lag_ns
+        obstacle_set = schemas.ObstacleSet(seq=self.obstacle_seq, source_stamp_ns=cell_now_ns - int(age_ms * 1e6),
                                            obstacles=self.obstacles, motion_detected=self.motion)
-        actions, self.status = self.ex.step(Inputs(self.now, self.state(), obstacle_set, new_frame, set(self.alive)))
+        actions, self.status = self.ex.step(Inputs(self.now, self.state(), obstacle_set, new_frame, set(self.alive),
+                                                   state_received_ns=self.now - self.state_delay_ns))
         return self.apply(actions)
 
 
@@ -188,6 +192,23 @@ def test_stale_perception_stops_and_missing_planner_token_stops(world):
     assert cell.mode == "executing"
     cell.alive.discard("planner")
     assert cell.step(advance=5) == ["stop"] and cell.ex.state == "stale_input"
+
+
+def test_ages_are_measured_on_the_cells_clock_when_it_runs_behind_the_monitors(world):
+    cell = Cell(world, make(world))
+    cell.cell_clock_lag_ns = 500_000_000  # a simulator that fell half a second behind
+    assert cell.step(advance=5, age_ms=30.0) == []
+    assert cell.ex.state == "clear" and cell.status.perception_age_ms == pytest.approx(30.0)
+    assert cell.step(advance=5, age_ms=250.0) == ["stop"] and cell.ex.state == "stale_input"
+    cell.step()
+    cell.step()
+    assert cell.mode == "executing"
+    # The robot's clock goes on from the newest state by the time since it arrived: a silent
+    # bridge makes both the state and the obstacles old.
+    cell.state_delay_ns = 160_000_000
+    assert cell.step(advance=5, age_ms=30.0) == ["stop"]
+    assert cell.status.perception_age_ms == pytest.approx(30.0)
+    assert "joint state 160 ms old" in cell.ex.stats.events[-1][2]
 
 
 def test_safe_stop_mode_stops_on_motion_and_resumes_only_on_command(world):
