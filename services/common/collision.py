@@ -58,25 +58,63 @@ _CLEARANCE_TOLERANCE_M = 5e-4
 class ObstacleGeometry:
     """An obstacle prepared for checking (build once per ObstacleSet, reuse across checks).
 
+    The broad phase reads only the box and the 26-DOP, made at once for every obstacle; the hull
+    (faces and planes) is checked or rebuilt on first use, by the narrow phase or
+    :func:`point_clearance`, so the obstacles far from the arm never pay for it.
+
     Attributes
     ----------
     id : the obstacle's id.
-    vertices : (V, 3) m, base_link.
-    faces : (F, 3) int, outward triangles of the convex hull of the vertices.
-    plane_normals : (F, 3) unit outward face normals.
-    plane_offsets : (F,) m; every vertex v satisfies ``plane_normals @ v <= plane_offsets``.
+    sent_vertices : (V, 3) m, base_link, the vertices as received.
+    sent_faces : (F, 3) int, the triangles as received (any, even invalid, indices).
     dop_offsets : (26,) m, ``max(_DOP_DIRECTIONS @ v)`` over the vertices.
     aabb_min, aabb_max : (3,) m, box of the vertices.
+    vertices : (H, 3) m, the hull's vertices (the sent ones when the sent faces are the hull).
+    faces : (F', 3) int, outward triangles of the convex hull of the vertices.
+    plane_normals : (F', 3) unit outward face normals.
+    plane_offsets : (F',) m; every vertex v satisfies ``plane_normals @ v <= plane_offsets``.
     """
 
     id: int
-    vertices: np.ndarray
-    faces: np.ndarray
-    plane_normals: np.ndarray
-    plane_offsets: np.ndarray
+    sent_vertices: np.ndarray
+    sent_faces: np.ndarray
     dop_offsets: np.ndarray
     aabb_min: np.ndarray
     aabb_max: np.ndarray
+
+    @functools.cached_property
+    def _hull(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(vertices, faces, plane_normals, plane_offsets): the sent faces when they form the
+        convex hull of the sent vertices (every vertex used, a closed triangulation, no vertex
+        outside a face plane), else the hull recomputed from the vertices."""
+        planes = _hull_planes(self.sent_vertices, self.sent_faces)
+        if planes is not None and planes.is_hull:
+            hull = self.sent_vertices, self.sent_faces, planes.normals, planes.offsets
+        else:
+            # Not the hull as sent: rebuild it (rare; perception sends hulls).
+            vertices, faces = _convex_hull(self.sent_vertices, self.id)
+            planes = _hull_planes(vertices, faces)
+            keep = ~planes.degenerate
+            hull = vertices, faces[keep], planes.normals[keep], planes.offsets[keep]
+        for a in hull:
+            a.setflags(write=False)
+        return hull
+
+    @property
+    def vertices(self) -> np.ndarray:
+        return self._hull[0]
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self._hull[1]
+
+    @property
+    def plane_normals(self) -> np.ndarray:
+        return self._hull[2]
+
+    @property
+    def plane_offsets(self) -> np.ndarray:
+        return self._hull[3]
 
     @functools.cached_property
     def fcl_object(self) -> fcl.CollisionObject:
@@ -204,9 +242,8 @@ def prepare_obstacles(obstacles: Sequence) -> list[ObstacleGeometry]:
     """ObstacleGeometry of each obstacle: ``schemas.Obstacle`` (or anything with ``id``,
     ``vertices`` (V, 3) and ``faces`` (F, 3)) or already prepared.
 
-    The given faces are used when they form the convex hull of the vertices (every vertex used,
-    a closed triangulation, no vertex outside a face plane); otherwise the hull is recomputed
-    from the vertices. All obstacles are prepared in one vectorised pass.
+    Boxes and 26-DOPs of all obstacles in one vectorised pass over their stacked vertices; each
+    hull is checked (or rebuilt) on first use, see :class:`ObstacleGeometry`.
     """
     out = list(obstacles)
     todo = [i for i, o in enumerate(out) if not isinstance(o, ObstacleGeometry)]
@@ -219,25 +256,22 @@ def prepare_obstacles(obstacles: Sequence) -> list[ObstacleGeometry]:
             raise ValueError(f"obstacle {o.id}: vertices must have shape (V >= 4, 3), "
                              f"got {v.shape}")
     faces = [np.asarray(o.faces, dtype=np.int64).reshape(-1, 3) for o in raw]
-    batch = _HullBatch(vertices, faces)
-    if not batch.finite.all():
-        raise ValueError(f"obstacle {raw[int(np.argmin(batch.finite))].id}: "
-                         "vertices contain NaN or inf")
-    normals = [batch.normals[k, :len(f)] for k, f in enumerate(faces)]
-    offsets = [batch.offsets[k, :len(f)] for k, f in enumerate(faces)]
-    for k in np.flatnonzero(~batch.is_hull):
-        # Not the hull as sent: rebuild it (rare; perception sends hulls).
-        vertices[k], hull_faces = _convex_hull(vertices[k], raw[k].id)
-        single = _HullBatch([vertices[k]], [hull_faces])
-        keep = ~single.degenerate[0]
-        faces[k], normals[k], offsets[k] = (hull_faces[keep], single.normals[0][keep],
-                                            single.offsets[0][keep])
+    stacked = np.concatenate(vertices)
+    finite = np.isfinite(stacked).all(axis=1)
+    starts = np.cumsum([0] + [len(v) for v in vertices[:-1]])
+    if not finite.all():
+        owner = int(np.searchsorted(starts, np.argmin(finite), side="right")) - 1
+        raise ValueError(f"obstacle {raw[owner].id}: vertices contain NaN or inf")
+    dop_offsets = np.maximum.reduceat(stacked @ _DOP_DIRECTIONS.T, starts, axis=0)
+    aabb_min = np.minimum.reduceat(stacked, starts, axis=0)
+    aabb_max = np.maximum.reduceat(stacked, starts, axis=0)
+    for a in (dop_offsets, aabb_min, aabb_max):
+        a.setflags(write=False)
     for k, (i, o) in enumerate(zip(todo, raw)):
-        arrays = (vertices[k], faces[k], normals[k], offsets[k], batch.dop_offsets[k],
-                  batch.aabb_min[k], batch.aabb_max[k])
-        for a in arrays:
-            a.setflags(write=False)
-        out[i] = ObstacleGeometry(int(o.id), *arrays)
+        vertices[k].setflags(write=False)
+        faces[k].setflags(write=False)
+        out[i] = ObstacleGeometry(int(o.id), vertices[k], faces[k], dop_offsets[k],
+                                  aabb_min[k], aabb_max[k])
     return out
 
 
@@ -411,13 +445,15 @@ class _Check:
         if exact_clearance:
             link_min = self._link_min_clearances(checked)
         exact = self.exact[:checked]
-        bound = np.where(np.isnan(exact), self.bound[:checked], exact)
         if n_obstacles:
-            bound = np.maximum(bound, 0.0)
-            waypoint_clearance = bound.min(axis=(1, 2))
+            # Over the obstacles first (the contiguous axis): a reduction over (0, 2) at once is
+            # several times slower. max(min(x), 0) = min(max(x, 0)).
+            pair_bound = np.maximum(np.where(np.isnan(exact), self.bound[:checked], exact)
+                                    .min(axis=2), 0.0)                       # (W, Lc)
+            waypoint_clearance = pair_bound.min(axis=1)
             waypoint_clearance[colliding[:checked]] = 0.0
             if not exact_clearance:
-                link_min = bound.min(axis=(0, 2))
+                link_min = pair_bound.min(axis=0)
         else:
             waypoint_clearance = np.full(checked, np.inf)
             link_min = np.full(len(self.links), np.inf)
@@ -678,9 +714,8 @@ def _link_planes(collision_model: RobotCollisionModel) -> list[tuple[np.ndarray,
 def _link_planes_of(model, padding_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
     planes = []
     for link in RobotCollisionModel(model, padding_m).links:
-        # One link per batch: padding hulls of ~1000 faces to a common size would cost memory.
-        batch = _HullBatch([link.hull_vertices], [link.hull_faces])
-        planes.append((batch.normals[0], batch.offsets[0]))
+        link_planes = _hull_planes(link.hull_vertices, link.hull_faces)
+        planes.append((link_planes.normals, link_planes.offsets))
     return planes
 
 
@@ -692,66 +727,48 @@ def _box_gap(a_min: np.ndarray, a_max: np.ndarray, b_min: np.ndarray,
     return np.sqrt(np.einsum("...i,...i->...", gap, gap))
 
 
-class _HullBatch:
-    """Face planes, 26-DOP and boxes of several obstacles at once, on arrays padded to the
-    largest obstacle with repeats of each obstacle's first vertex and first face.
+@dataclass(frozen=True)
+class _HullPlanes:
+    """Face planes of a triangulated point set.
 
-    Attributes (k: obstacle, padded axes beyond an obstacle's own V or F are repeats)
+    Attributes
     ----------
-    finite : (K,) bool, no NaN or inf among the vertices.
-    normals : (K, F, 3) unit triangle normals, oriented away from the vertex mean.
-    offsets : (K, F) m, largest ``normal @ v`` over the vertices: every vertex lies inside
-        every plane.
-    degenerate : (K, F) bool, zero-area triangles.
-    is_hull : (K,) bool, the triangles are a closed convex hull using every vertex
-        (V - E + F = 2 with E = 3F/2, so F = 2V - 4; every index valid; no degenerate triangle;
-        no vertex outside a face plane by more than _HULL_TOLERANCE_M).
-    dop_offsets : (K, 26) m; aabb_min, aabb_max : (K, 3) m.
+    normals : (F, 3) unit triangle normals, oriented away from the vertex mean.
+    offsets : (F,) m, largest ``normal @ v`` over the vertices: every vertex lies inside every
+        plane.
+    degenerate : (F,) bool, zero-area triangles.
+    is_hull : the triangles are a closed convex hull using every vertex (V - E + F = 2 with
+        E = 3F/2, so F = 2V - 4; no degenerate triangle; no vertex outside a face plane by more
+        than _HULL_TOLERANCE_M).
     """
 
-    def __init__(self, vertices: list[np.ndarray], faces: list[np.ndarray]) -> None:
-        count = len(vertices)
-        n_vertices = np.array([len(v) for v in vertices])
-        n_faces = np.array([len(f) for f in faces])
-        flat = np.concatenate(faces).ravel() if n_faces.sum() else np.zeros(0, dtype=np.int64)
-        owner = np.repeat(np.arange(count), 3 * n_faces)
-        index_ok = (flat >= 0) & (flat < n_vertices[owner])
-        bad_index = np.bincount(owner[~index_ok], minlength=count) > 0
-        padded_v = np.empty((count, n_vertices.max(), 3))
-        padded_f = np.zeros((count, max(n_faces.max(), 1), 3), dtype=np.int64)
-        for k, (v, f) in enumerate(zip(vertices, faces)):
-            padded_v[k, :len(v)] = v
-            padded_v[k, len(v):] = v[0]
-            if len(f) and not bad_index[k]:
-                padded_f[k, :len(f)] = f
-                padded_f[k, len(f):] = f[0]
-        self.finite = np.isfinite(padded_v).all(axis=(1, 2))
-        padded_v[~self.finite] = 0.0
-        flat_faces = padded_f + (np.arange(count) * padded_v.shape[1])[:, None, None]
-        corners = np.take(padded_v.reshape(-1, 3), flat_faces, axis=0)     # (K, F, 3, 3)
-        a = corners[:, :, 0]
-        normals = _cross(corners[:, :, 1] - a, corners[:, :, 2] - a)
-        norms = np.sqrt(np.einsum("kfi,kfi->kf", normals, normals))
-        self.degenerate = norms <= 0.0
-        normals /= np.where(self.degenerate, 1.0, norms)[..., None]
-        # The vertex mean (padding repeats included) is inside a convex hull.
-        inward = np.einsum("kfi,kfi->kf", normals, padded_v.mean(axis=1)[:, None, :] - a) > 0.0
-        normals *= np.where(inward, -1.0, 1.0)[..., None]
-        self.normals = normals
-        # (K, V, F) reduced over V: the fast axis order for numpy's max.
-        self.offsets = (padded_v @ normals.transpose(0, 2, 1)).max(axis=1)
-        real_face = np.arange(padded_f.shape[1]) < n_faces[:, None]
-        slack = np.where(real_face, self.offsets - np.einsum("kfi,kfi->kf", normals, a), 0.0)
-        used = np.bincount(flat_faces.ravel(), minlength=padded_v[..., 0].size).reshape(
-            padded_v.shape[:2])
-        real_vertex = np.arange(padded_v.shape[1]) < n_vertices[:, None]
-        self.is_hull = ((n_faces == 2 * n_vertices - 4) & ~bad_index
-                        & ~(self.degenerate & real_face).any(axis=1)
-                        & ((used > 0) | ~real_vertex).all(axis=1)
-                        & (slack.max(axis=1) <= _HULL_TOLERANCE_M))
-        self.dop_offsets = np.max(padded_v @ _DOP_DIRECTIONS.T, axis=1)
-        self.aabb_min = padded_v.min(axis=1)
-        self.aabb_max = padded_v.max(axis=1)
+    normals: np.ndarray
+    offsets: np.ndarray
+    degenerate: np.ndarray
+    is_hull: bool
+
+
+def _hull_planes(vertices: np.ndarray, faces: np.ndarray) -> _HullPlanes | None:
+    """Face planes of triangles (F, 3) int over vertices (V, 3) m; None when some index is not
+    a vertex (or there are no triangles)."""
+    n_vertices, n_faces = len(vertices), len(faces)
+    if n_faces == 0 or faces.min() < 0 or faces.max() >= n_vertices:
+        return None
+    corners = vertices[faces]                                                # (F, 3, 3)
+    a = corners[:, 0]
+    normals = _cross(corners[:, 1] - a, corners[:, 2] - a)
+    norms = np.sqrt(np.einsum("fi,fi->f", normals, normals))
+    degenerate = norms <= 0.0
+    normals /= np.where(degenerate, 1.0, norms)[:, None]
+    # The vertex mean is inside a convex hull.
+    inward = np.einsum("fi,fi->f", normals, vertices.mean(axis=0) - a) > 0.0
+    normals *= np.where(inward, -1.0, 1.0)[:, None]
+    offsets = (vertices @ normals.T).max(axis=0)
+    slack = offsets - np.einsum("fi,fi->f", normals, a)
+    is_hull = bool(n_faces == 2 * n_vertices - 4 and not degenerate.any()
+                   and slack.max() <= _HULL_TOLERANCE_M
+                   and np.bincount(faces.ravel(), minlength=n_vertices).all())
+    return _HullPlanes(normals, offsets, degenerate, is_hull)
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
