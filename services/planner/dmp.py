@@ -52,6 +52,7 @@ from typing import Protocol
 import numpy as np
 import scipy.linalg
 import scipy.ndimage
+import scipy.sparse
 import scipy.signal
 
 from services.common.transforms import quat_conjugate, quat_exp, quat_multiply, quat_normalize
@@ -208,8 +209,24 @@ def basis_count(tau_s: float, params: DMPParams) -> int:
     return max(params.n_basis, int(math.ceil(params.bases_per_s * tau_s)))
 
 
-def _gaussian_band(x: np.ndarray, n_basis: int, params: DMPParams) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised Gaussian activations of the bases near each phase.
+@functools.lru_cache(maxsize=16)
+def _cached_design(x_bytes: bytes, n_basis: int, alpha_x: float) -> tuple[scipy.sparse.csr_array, np.ndarray]:
+    """The band of :func:`_gaussian_band` as a sparse (B, N) matrix Ψᵀ, and its row sums
+    Σₙ ψᵢ(xₙ) (B,): the locally weighted regression's numerators are one product Ψᵀ f and the
+    forcing term one product Ψ w. Cached by the phases' values (the planner learns and rolls
+    out on the same grids request after request); shared, so not to be modified."""
+    x = np.frombuffer(x_bytes, dtype=float)
+    index, psi = _gaussian_band(x, n_basis, alpha_x)
+    samples = np.broadcast_to(np.arange(len(x))[:, None], index.shape)
+    # Clipped duplicates carry ψ = 0 and are summed into their genuine entry.
+    design = scipy.sparse.csr_array((psi.ravel(), (index.ravel(), samples.ravel())), shape=(n_basis, len(x)))
+    den = np.bincount(index.ravel(), weights=psi.ravel(), minlength=n_basis)
+    den.setflags(write=False)
+    return design, den
+
+
+def _gaussian_band(x: np.ndarray, n_basis: int, alpha_x: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised Gaussian activations of the bases near each phase x (N,).
 
     Centres cᵢ = exp(−α_x i/(B−1)) are evenly spaced in time over [0, τ]; neighbours cross at
     half height (hᵢ = 4 ln 2 / (cᵢ − cᵢ₊₁)²). Only the 2·_BAND + 1 bases nearest in time are
@@ -220,8 +237,8 @@ def _gaussian_band(x: np.ndarray, n_basis: int, params: DMPParams) -> tuple[np.n
     index : (N, 2·_BAND + 1) int basis indices, clipped to [0, B−1].
     weight : (N, 2·_BAND + 1) ψᵢ/Σψ, zero where an index was clipped.
     """
-    c, h = _gaussian_centres(n_basis, params.alpha_x)
-    u = -np.log(np.maximum(x, 1e-300)) / params.alpha_x * (n_basis - 1)
+    c, h = _gaussian_centres(n_basis, alpha_x)
+    u = -np.log(np.maximum(x, 1e-300)) / alpha_x * (n_basis - 1)
     nearest = np.clip(np.rint(u).astype(int), 0, n_basis - 1)
     raw = nearest[:, None] + np.arange(-_BAND, _BAND + 1)
     index = np.clip(raw, 0, n_basis - 1)
@@ -258,8 +275,9 @@ def forcing(x: np.ndarray, weights: np.ndarray, params: DMPParams) -> np.ndarray
     x = np.asarray(x, dtype=float)
     n_basis = weights.shape[0]
     if params.basis == "gaussian":
-        index, psi = _gaussian_band(x, n_basis, params)
-        return np.einsum("nb,nbd->nd", psi * gate(x, params)[:, None], weights[index])
+        x = np.ascontiguousarray(x, dtype=float)
+        design, _ = _cached_design(x.tobytes(), n_basis, params.alpha_x)
+        return (design.T @ weights) * gate(x, params)[:, None]
     return (_fourier_features(x, n_basis) * gate(x, params)[:, None]) @ weights
 
 
@@ -273,12 +291,9 @@ def _fit(x: np.ndarray, target: np.ndarray, n_basis: int, params: DMPParams) -> 
     if params.basis == "gaussian":
         # Locally weighted regression (Ijspeert 2013 eq. 2.14): per basis i, the ψᵢ-weighted fit
         # of target ≈ wᵢ; the normalised activations blend these local fits.
-        index, psi = _gaussian_band(x, n_basis, params)
-        flat = index.ravel()
-        den = np.bincount(flat, weights=psi.ravel(), minlength=n_basis)
-        num = np.stack([np.bincount(flat, weights=(psi * col[:, None]).ravel(), minlength=n_basis)
-                        for col in target.T], axis=1)
-        return num / (den + params.ridge * max(float(den.max()), 1e-300))[:, None]
+        x = np.ascontiguousarray(x, dtype=float)
+        design, den = _cached_design(x.tobytes(), n_basis, params.alpha_x)
+        return (design @ target) / (den + params.ridge * max(float(den.max()), 1e-300))[:, None]
     phi = _fourier_features(x, n_basis)
     gram = phi.T @ phi
     gram[np.diag_indices_from(gram)] += params.ridge * max(float(np.trace(gram)), 1e-300)
@@ -608,6 +623,17 @@ def quat_log_continuous(quaternions: np.ndarray, reference: np.ndarray | None = 
     return v * np.where(s > 1e-12, angle / np.maximum(s, 1e-12), 2.0)[:, None]
 
 
+def _times_quat(q: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Hamilton products q ⊗ c of quaternions q (N, 4) with one quaternion c (4,), scalar-last:
+    one product with the 4×4 matrix of right multiplication by c (N, 4)."""
+    x, y, z, w = (float(v) for v in c)
+    right = np.array([[w, -z, y, -x],
+                      [z, w, -x, -y],
+                      [-y, x, w, -z],
+                      [x, y, z, w]])
+    return q @ right
+
+
 @dataclass(frozen=True)
 class CartesianDMP:
     """Position DMP plus orientation DMP of a TCP path, integrated as one 6-D linear system.
@@ -633,7 +659,7 @@ class CartesianDMP:
         goal = quat_normalize(poses[-1, 3:])
         # Unwrapped from the goal backwards, so that e is exactly 0 at the goal however far the
         # tool turned before it (quat_log_continuous normalises).
-        e = quat_log_continuous(quat_multiply(poses[:, 3:], quat_conjugate(goal))[::-1])[::-1]
+        e = quat_log_continuous(_times_quat(poses[:, 3:], quat_conjugate(goal))[::-1])[::-1]
         return cls(dmp=DMP.learn(times_s, np.concatenate([poses[:, :3], e], axis=1), params),
                    demo_goal_quat=goal, demo_start_rotvec=e[0])
 
@@ -709,7 +735,7 @@ class CartesianDMP:
         _check_grid(tau_s, dt_s, settle_fraction)
         free = self.dmp._free(start, goal, velocity, tau_s, dt_s, settle_fraction)
         e = free.states[:, 0, 3:]
-        quats = quat_multiply(quat_exp(e), goal_q)          # unit: a product of unit quaternions
+        quats = _times_quat(quat_exp(e), goal_q)            # unit: a product of unit quaternions
         quats *= np.where(quats[:, 3:] < 0.0, -1.0, 1.0)     # scalar part ≥ 0, as quat_normalize
         return _FreeCartesian(free.times_s, free.states, free.n_main, free.disc, goal, quats,
                               np.linalg.norm(e, axis=1))
