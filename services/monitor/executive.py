@@ -102,6 +102,11 @@ class MonitorConfig:
     splice_min_rate : float
         The hand-over point is no later than where the arm still moves at this share of the
         path's speed; when that leaves less than ``splice_lead_s``, the plan starts from rest.
+    replan_dt_s : float
+        Time step of the avoiding plans asked for, s; the rest of the path goes to the planner
+        sampled no finer either. Twice the planner's default (0.01 s), a fifth of the
+        original's Cartesian DMP step (0.1 s): half the points make the plan come about twice as
+        soon, and the bridge interpolates between them.
     """
 
     trigger_distance_m: float = 0.25
@@ -117,9 +122,10 @@ class MonitorConfig:
     splice_lead_s: float | None = 0.04
     splice_lead_max_s: float = 0.15
     splice_min_rate: float = 0.05
+    replan_dt_s: float = 0.02
 
     def __post_init__(self):
-        for name in ("trigger_distance_m", "perception_max_age_ms", "state_max_age_ms", "replan_retry_s"):
+        for name in ("trigger_distance_m", "perception_max_age_ms", "state_max_age_ms", "replan_retry_s", "replan_dt_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"monitor.{name}: expected > 0, got {getattr(self, name)}")
         for name in ("debounce_frames", "clear_frames_to_resume", "progress_window"):
@@ -148,6 +154,25 @@ class PlanQuery:
     """Ask the planner; answer with :meth:`Executive.on_plan`."""
 
     request: schemas.PlanRequest
+
+
+def demo_at_step(times_s: np.ndarray, poses: np.ndarray, step_s: float) -> schemas.CartesianPath:
+    """The rest of a path as a planner's demo, sampled no finer than the plan's step.
+
+    Parameters
+    ----------
+    times_s : (N,) s, increasing, from 0.
+    poses : (N, 7) TCP poses (x, y, z, qx, qy, qz, qw) at those times.
+    step_s : s, the plan's time step.
+
+    Returns
+    -------
+    The first point at or after every multiple of ``step_s``, and the last point: learning
+    from every point of an 8 ms recording would only cost the planner time.
+    """
+    keep = np.unique(np.searchsorted(times_s, np.arange(0.0, times_s[-1], step_s) - 1e-9))
+    keep = np.append(keep[keep < len(times_s) - 1], len(times_s) - 1)
+    return schemas.CartesianPath(times=times_s[keep], poses=poses[keep])
 
 
 @dataclass
@@ -529,9 +554,9 @@ class Executive:
         if len(times) < 2:
             times, poses = np.array([0.0, 0.1]), np.vstack([poses[-1], poses[-1]])
         return schemas.PlanRequest(
-            kind="avoid", demo=schemas.CartesianPath(times=times, poses=poses),
+            kind="avoid", demo=demo_at_step(times, poses, self.config.replan_dt_s),
             start=np.asarray(js.position, dtype=float), start_pose=np.asarray(js.tcp_pose, dtype=float),
-            goal=poses[-1], obstacles=list(obstacles.obstacles),
+            goal=poses[-1], obstacles=list(obstacles.obstacles), dt=self.config.replan_dt_s,
         )
 
     def _splice_query(self, run: Run, js: schemas.JointState, obstacles: schemas.ObstacleSet,
@@ -567,13 +592,13 @@ class Executive:
         pose_at = kinematics.tcp_poses(self.model, q_at)
         rest_times = times[k:] - at_s
         keep = rest_times > 1e-6  # a point at the hand-over itself is the new start
-        demo = schemas.CartesianPath(times=np.concatenate([[0.0], rest_times[keep]]),
-                                     poses=np.vstack([pose_at, np.asarray(run.tcp_poses[k:])[keep]]))
+        demo = demo_at_step(np.concatenate([[0.0], rest_times[keep]]),
+                            np.vstack([pose_at, np.asarray(run.tcp_poses[k:])[keep]]), cfg.replan_dt_s)
         self._splice = Splice(trajectory=run.trajectory, tcp_poses=run.tcp_poses, index=run.index, at_s=float(at_s),
                               lead_s=lead_s)
         return PlanQuery(schemas.PlanRequest(
             kind="avoid", demo=demo, start=q_at, start_pose=pose_at, start_velocity=velocity_at,
-            goal=demo.poses[-1], obstacles=list(obstacles.obstacles),
+            goal=demo.poses[-1], obstacles=list(obstacles.obstacles), dt=cfg.replan_dt_s,
         ))
 
     def _can_still_splice(self, splice: Splice, js: schemas.JointState | None) -> bool:

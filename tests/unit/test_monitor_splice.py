@@ -90,7 +90,10 @@ class BridgeCell:
         moves it that much faster than the arm."""
         k = int(np.argmin(np.linalg.norm(self.tcp[:, :3] - request.demo.poses[1, :3], axis=1)))
         t = np.asarray(request.demo.times, dtype=float)
-        q = np.vstack([request.start, np.asarray(self.demo.positions)[k:] + np.array([kink_rad_s * t[1], 0, 0, 0, 0, 0])])
+        # The demo is the path sampled at the plan's step from its point k on: the path there.
+        path_times = np.asarray(self.demo.times) - self.demo.times[k] + t[1]
+        onward = np.column_stack([np.interp(t[1:], path_times, joint) for joint in np.asarray(self.demo.positions).T])
+        q = np.vstack([request.start, onward + np.array([kink_rad_s * t[1], 0, 0, 0, 0, 0])])
         response = schemas.PlanResponse(status="ok", path=schemas.CartesianPath(times=t, poses=kinematics.tcp_poses(self.model, q)),
                                         trajectory=schemas.JointTrajectory(times=t, positions=q), min_clearance_m=0.05)
         self.carry_out(self.ex.on_plan(response, schemas.ObstacleSet(obstacles=self.obstacles), self.states[-1],
@@ -128,6 +131,11 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     np.testing.assert_allclose(request.start, positions[k] + (splice_at_s - times[k]) * (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
     np.testing.assert_allclose(request.start_velocity, (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
     np.testing.assert_allclose(request.demo.poses[-1], cell.tcp[-1], atol=1e-12)
+    # The rest of the 8 ms recording goes to the planner at the plan's step, 0.02 s.
+    step_s = MonitorConfig().replan_dt_s
+    assert request.dt == step_s and np.all(np.diff(request.demo.times) > 0.0)
+    assert abs(len(request.demo.times) - request.demo.times[-1] / step_s) <= 2
+    np.testing.assert_allclose(request.demo.times[-1], times[-1] - splice_at_s, atol=1e-12)
 
     cell.tick()  # the planner takes a control period
     cell.obstacles = []

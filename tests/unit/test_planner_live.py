@@ -2,7 +2,8 @@
 from where the monitor stops the arm in front of a box on the path.
 
 As the monitor asks (services/monitor/executive.py): start = the measured joints, start_pose =
-their TCP pose, demo = the remaining Cartesian TCP path re-timed from 0, goal = its last pose.
+their TCP pose, demo = the remaining Cartesian TCP path re-timed from 0 and sampled at the plan's
+step (monitor.replan_dt_s), goal = its last pose.
 The box (0.1, 0.2, 0.3 m) is centred on the demo's TCP path at 0.35, 0.5 and 0.65 of its arc
 length (ScenarioRunner.path_point), and the arm stops about 0.25 m of tool travel before the
 first waypoint where it would come within the monitor's 2 cm of the box (its trigger distance).
@@ -22,7 +23,7 @@ import schemas
 from services.common import collision, kinematics
 from services.common.link_geometry import RobotCollisionModel
 from services.common.robot_model import load_robot
-from services.monitor.executive import MonitorConfig
+from services.monitor.executive import MonitorConfig, demo_at_step
 from services.monitor.scenarios import Box, load_demo_trajectory
 from services.planner import core
 
@@ -59,9 +60,10 @@ def _live_request(cell, size_m: float, fraction: float):
     hit = collision.check_trajectory(collision_model, demo.positions, [box],
                                      margin_m=MonitorConfig().clearance_margin_m, exact_clearance=False).first_hit
     stop = int(np.searchsorted(s, s[hit.index] - STOP_BEFORE_M))
+    step_s = MonitorConfig().replan_dt_s
     request = schemas.PlanRequest(
-        kind="avoid", demo=schemas.CartesianPath(times=demo.times[stop:] - demo.times[stop], poses=tcp[stop:]),
-        start=demo.positions[stop], start_pose=tcp[stop], goal=tcp[-1], obstacles=[box])
+        kind="avoid", demo=demo_at_step(demo.times[stop:] - demo.times[stop], tcp[stop:], step_s),
+        start=demo.positions[stop], start_pose=tcp[stop], goal=tcp[-1], obstacles=[box], dt=step_s)
     return request, box, stop
 
 
