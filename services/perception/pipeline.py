@@ -219,9 +219,22 @@ def outside_spheres_mask(
     radii = np.asarray(sphere_radii_m, dtype=np.float64).reshape(-1) + float(padding_m)
     if len(radii) != len(centers):
         raise ValueError(f"robot spheres: {len(centers)} centres but {len(radii)} radii")
-    keep = np.ones(len(points), dtype=bool)
     if len(centers) == 0 or len(points) == 0:
-        return keep
+        return np.ones(len(points), dtype=bool)
+    # |p - c|² <= r²  ⟺  2 c·p + (r² - |c|²) - |p|² >= 0: with p lifted to [p, 1, |p|²] and
+    # each sphere written as [2c, r² - |c|², -1], one (S, 5) × (5, N) product holds every
+    # test. Coordinates about the spheres' mean keep the squares small (less cancellation).
+    reference = centers.mean(axis=0)
+    centers = centers - reference
+    spheres = np.empty((len(centers), 5))
+    spheres[:, :3] = 2.0 * centers
+    spheres[:, 3] = radii**2 - np.einsum("ij,ij->i", centers, centers)
+    spheres[:, 4] = -1.0
+    lifted = np.empty((5, len(points)))
+    np.subtract(points.T, reference[:, None], out=lifted[:3])
+    lifted[3] = 1.0
+    np.einsum("ij,ij->j", lifted[:3], lifted[:3], out=lifted[4])
+    return (spheres @ lifted).max(axis=0) < 0.0
     # Only points inside the spheres' bounding box need the (spheres × points) test. Column
     # by column: numpy reduces a short inner axis slowly.
     lo = (centers - radii[:, None]).min(axis=0)
@@ -274,10 +287,6 @@ class VoxelGrid:
     def flat_index(self, cells: np.ndarray) -> np.ndarray:
         """(N, 3) int cells → (N,) int64 flat indices."""
         return cells[:, 0] * self.strides[0] + cells[:, 1] * self.strides[1] + cells[:, 2]
-
-    def centers_m(self, cells: np.ndarray) -> np.ndarray:
-        """(M, 3) cells → (M, 3) float64 centres in metres."""
-        return self.origin_m + (cells + 0.5) * self.voxel_size_m
 
     def unique(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Deduplicate cells without sorting.
@@ -789,8 +798,13 @@ class FramePipeline:
         n_robot_voxels : voxels removed.
         """
         cells, counts = self.voxelize(frame)
+        # In grid units (cell centres at cell + 0.5): no conversion of every voxel to metres.
+        grid = self.grid
         keep = outside_spheres_mask(
-            self.grid.centers_m(cells), sphere_centers_m, sphere_radii_m, self.self_filter_margin_m
+            cells + 0.5,
+            (np.asarray(sphere_centers_m, dtype=np.float64) - grid.origin_m) / grid.voxel_size_m,
+            np.asarray(sphere_radii_m, dtype=np.float64) / grid.voxel_size_m,
+            self.self_filter_margin_m / grid.voxel_size_m,
         )
         return cells[keep], counts[keep], int(len(keep) - keep.sum())
 
