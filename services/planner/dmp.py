@@ -383,6 +383,34 @@ def _propagate(disc: _Discrete, s0: np.ndarray, inputs: np.ndarray) -> np.ndarra
     return np.stack([pos, vel], axis=1)
 
 
+def _respond(disc: _Discrete, powers: np.ndarray, s0: np.ndarray, drive: np.ndarray) -> np.ndarray:
+    """States s_k of s_{k+1} = Φ s_k + Γa a_k + Γb a_{k+1} from s_0: (2, D), drive a (n + 1, D),
+    powers Φ^k (n + 1, 2, 2) (:func:`_powers`) → (n + 1, 2, D); :func:`_propagate` of those
+    inputs, in two filter passes over the drive.
+
+    The first-order hold is a 2-tap FIR on the drive, merged into each output's numerator; the
+    start enters as Φ^k (s_0 − Γb a_0), which removes the hold's term at k = 0.
+    """
+    p, ga, gb = disc.phi, disc.gamma_a, disc.gamma_b
+    den = [1.0, -(p[0, 0] + p[1, 1]), p[0, 0] * p[1, 1] - p[0, 1] * p[1, 0]]
+    hold_pos, hold_vel = [gb[0], ga[0]], [gb[1], ga[1]]
+    num_pos = np.convolve([1.0, -p[1, 1]], hold_pos) + np.convolve([0.0, p[0, 1]], hold_vel)
+    num_vel = np.convolve([0.0, p[1, 0]], hold_pos) + np.convolve([1.0, -p[0, 0]], hold_vel)
+    lf = scipy.signal.lfilter
+    states = np.stack([lf(num_pos, den, drive, axis=0), lf(num_vel, den, drive, axis=0)], axis=1)
+    states += np.einsum("kij,jd->kid", powers, s0 - np.outer(gb, drive[0]))
+    return states
+
+
+@functools.lru_cache(maxsize=32)
+def _powers(stiffness: float, damping: float, tau_s: float, dt_s: float, count: int) -> np.ndarray:
+    """Φ^k for k < count of :func:`_discretise`'s system: (count, 2, 2), by the filters of
+    :func:`_propagate`; cached, so read-only."""
+    out = _propagate(_discretise(stiffness, damping, tau_s, dt_s), np.eye(2), np.zeros((count - 1, 2, 2)))
+    out.setflags(write=False)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # The linear DMP (positions, joints, orientation rotation vectors)
 
@@ -475,13 +503,13 @@ class DMP:
         n = n_main + int(math.ceil(settle_fraction * tau_s / dt_s))
         times = np.arange(n + 1) * dt_s
         p = self.params
-        disc = _discretise(p.stiffness, p.damping_value, float(tau_s), float(dt_s))
+        system = (p.stiffness, p.damping_value, float(tau_s), float(dt_s))
+        disc = _discretise(*system)
         x = phase(times, tau_s, p)
         shift = (goal - start) - (self.demo_goal - self.demo_start)
         drive = p.stiffness * (forcing(x, self.weights, p) - np.outer(x * gate(x, p), shift)) / tau_s**2
-        inputs = disc.gamma_a[None, :, None] * drive[:-1, None] + disc.gamma_b[None, :, None] * drive[1:, None]
-        s0 = np.stack([start - goal, start_velocity])
-        return _FreeRollout(times, _propagate(disc, s0, inputs), n_main, disc)
+        states = _respond(disc, _powers(*system, n + 1), np.stack([start - goal, start_velocity]), drive)
+        return _FreeRollout(times, states, n_main, disc)
 
     def _check_rollout(self, start, goal, tau_s, dt_s, coupling, start_velocity, goal_tolerance,
                        settle_fraction):
@@ -608,9 +636,17 @@ def quat_log_continuous(quaternions: np.ndarray, reference: np.ndarray | None = 
     vectors are continuous (a tool turning more than half a turn about its axis). ``reference``
     (3,) picks, for the first sample, the representation nearest to it.
     """
-    q = quat_normalize(quaternions)
-    flips = np.concatenate([[1.0], np.sign(np.sum(q[1:] * q[:-1], axis=1) + 1e-300)])
-    q = q * np.cumprod(flips)[:, None]
+    # Normalised (the first with w ≥ 0, as quat_normalize) and sign-continuous, in one copy:
+    # the signs of the neighbours' dot products do not depend on the norms.
+    q = np.array(quaternions, dtype=float)
+    norm = np.sqrt(np.einsum("ni,ni->n", q, q))
+    if np.any(norm < 1e-12):
+        raise ValueError("quaternion of zero norm")
+    signs = np.empty(len(q))
+    signs[0] = -1.0 if q[0, 3] < 0.0 else 1.0
+    np.sign(np.einsum("ni,ni->n", q[1:], q[:-1]) + 1e-300, out=signs[1:])
+    q /= norm[:, None]
+    q *= np.cumprod(signs)[:, None]
     if reference is not None:
         r = quat_exp(reference)
         if float(np.dot(q[0], r)) < 0.0:
