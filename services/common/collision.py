@@ -417,6 +417,10 @@ class _Check:
         if obstacles:
             self.obstacle_min = np.stack([o.aabb_min for o in obstacles])
             self.obstacle_max = np.stack([o.aabb_max for o in obstacles])
+            # Component-major copies for the sphere bound, which runs over (3, rows) arrays.
+            self.obstacle_min_t = np.ascontiguousarray(self.obstacle_min.T)    # (3, O)
+            self.obstacle_max_t = np.ascontiguousarray(self.obstacle_max.T)
+            self.dop_offsets_t = np.stack([o.dop_offsets for o in obstacles], axis=1)  # (26, O)
             blocks = slice(self.first_block, last_block)
             self.block_gap = _box_gap(trajectory.block_box_min[blocks][:, links, None],
                                       trajectory.block_box_max[blocks][:, links, None],
@@ -538,35 +542,52 @@ class _Check:
         self.bound[w, l, o] = np.maximum(self.bound[w, l, o], gap)
 
     def _refine(self, triples: np.ndarray, below_m: float | np.ndarray = np.inf) -> None:
-        """Sphere bound of the given (K, 3) triples. Spheres whose box distance already puts
-        them beyond ``below_m`` (scalar or per triple) skip the 26-DOP planes: the triple's
-        bound is then looser there but still above ``below_m``."""
+        """Sphere bound of the given (K, 3) triples: ``max(box distance, 26-DOP distance) -
+        radius`` minimised over the link's spheres.
+
+        The 26-DOP planes run only where they can lower that minimum: first for each triple's
+        sphere of smallest box bound, then for the spheres whose box bound lies below what that
+        one gave (the others' box bounds are no lower, so the minimum is the same as with the
+        planes everywhere). Spheres whose box bound already puts them beyond ``below_m`` (scalar
+        or per triple) skip the planes as well: the triple's bound is then looser there but
+        still above ``below_m``."""
         unrefined = ~self.refined[tuple(triples.T)]
         triples = triples[unrefined]
         if len(triples) == 0:
             return
-        below_m = np.broadcast_to(below_m, unrefined.shape)[unrefined]
         counts = self.sphere_count[triples[:, 1]]
         row_triple = np.repeat(np.arange(len(triples)), counts)
         row_starts = np.cumsum(counts) - counts
         spheres = (self.first_sphere[triples[row_triple, 1]]
                    + np.arange(len(row_triple)) - row_starts[row_triple])
-        centers = self.trajectory.sphere_centers[self.start + triples[row_triple, 0], spheres]
+        # (3, R) centres gathered from the sphere- and component-major (S, 3, N) storage.
+        by_sphere = np.ascontiguousarray(self.trajectory.sphere_centers.transpose(1, 2, 0))
+        n_total = by_sphere.shape[2]
+        centers = np.take(by_sphere.ravel(), spheres * 3 * n_total + self.start
+                          + triples[row_triple, 0] + (np.arange(3) * n_total)[:, None])
         row_obstacle = triples[row_triple, 2]
-        box_distance = _box_gap(centers, centers, np.take(self.obstacle_min, row_obstacle, axis=0),
-                                np.take(self.obstacle_max, row_obstacle, axis=0))
+        gap = np.maximum(np.take(self.obstacle_min_t, row_obstacle, axis=1) - centers,
+                         centers - np.take(self.obstacle_max_t, row_obstacle, axis=1))
+        np.maximum(gap, 0.0, out=gap)
+        box_distance = np.sqrt(np.einsum("ir,ir->r", gap, gap))
         radii = np.take(self.model.sphere_radii, spheres)
         row_bound = box_distance - radii
-        # The planes, per obstacle, for the rows still below the limit.
-        rows = np.flatnonzero(row_bound <= below_m[row_triple])
-        rows = rows[np.argsort(row_obstacle[rows], kind="stable")]
-        along = _DOP_DIRECTIONS @ centers[rows].T                        # (26, R')
-        cuts = np.searchsorted(row_obstacle[rows], np.arange(len(self.obstacles) + 1))
-        for o in np.flatnonzero(np.diff(cuts)):
-            part = slice(cuts[o], cuts[o + 1])
-            dop_distance = (along[:, part] - self.obstacles[o].dop_offsets[:, None]).max(axis=0)
-            r = rows[part]
-            row_bound[r] = np.maximum(box_distance[r], dop_distance) - radii[r]
+
+        def with_planes(rows: np.ndarray) -> None:
+            along = _DOP_DIRECTIONS @ np.take(centers, rows, axis=1)                # (26, R')
+            along -= np.take(self.dop_offsets_t, row_obstacle[rows], axis=1)
+            row_bound[rows] = np.maximum(box_distance[rows], along.max(axis=0)) - radii[rows]
+
+        box_min = np.minimum.reduceat(row_bound, row_starts)
+        below_m = np.broadcast_to(below_m, unrefined.shape)[unrefined]
+        lowest = np.flatnonzero(row_bound == box_min[row_triple])
+        lowest = lowest[np.r_[True, row_triple[lowest[1:]] != row_triple[lowest[:-1]]]]
+        lowest = lowest[box_min <= below_m]
+        with_planes(lowest)
+        upper = np.full(len(triples), -np.inf)
+        upper[row_triple[lowest]] = row_bound[lowest]
+        with_planes(np.flatnonzero((row_bound < upper[row_triple])
+                                   & (row_bound <= below_m[row_triple])))
         index = tuple(triples.T)
         self.bound[index] = np.maximum(self.bound[index],
                                        np.minimum.reduceat(row_bound, row_starts))
