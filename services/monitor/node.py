@@ -122,11 +122,14 @@ class MonitorNode:
             self._last_published_ns = now
 
     def _carry_out(self, actions: list) -> None:
+        # Plan queries first: handing one to the worker takes microseconds, and the plan then
+        # runs while the bridge command (a stop, most urgently) waits for its ack.
+        for action in actions:
+            if isinstance(action, PlanQuery):
+                self._planner.submit(self._ask_planner, action.request)
         for action in actions:
             if isinstance(action, BridgeCommand):
                 self._send(action)
-            elif isinstance(action, PlanQuery):
-                self._planner.submit(self._ask_planner, action.request)
 
     def _ask_planner(self, request: schemas.PlanRequest) -> None:
         t0 = time.perf_counter()
