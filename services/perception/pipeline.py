@@ -235,21 +235,6 @@ def outside_spheres_mask(
     lifted[3] = 1.0
     np.einsum("ij,ij->j", lifted[:3], lifted[:3], out=lifted[4])
     return (spheres @ lifted).max(axis=0) < 0.0
-    # Only points inside the spheres' bounding box need the (spheres × points) test. Column
-    # by column: numpy reduces a short inner axis slowly.
-    lo = (centers - radii[:, None]).min(axis=0)
-    hi = (centers + radii[:, None]).max(axis=0)
-    near = (points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0])
-    for axis in (1, 2):
-        near &= (points[:, axis] >= lo[axis]) & (points[:, axis] <= hi[axis])
-    candidates = np.flatnonzero(near)
-    p = points[candidates]
-    # |p - c|² <= r²  ⟺  2 c·p + r² - |c|² >= |p|²: one (S, N) product, reduced over its
-    # long-strided first axis.
-    reach = (2.0 * centers) @ p.T
-    reach += (radii**2 - np.einsum("ij,ij->i", centers, centers))[:, None]
-    keep[candidates] = reach.max(axis=0) < np.einsum("ij,ij->i", p, p)
-    return keep
 
 
 class VoxelGrid:
