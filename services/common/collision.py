@@ -137,8 +137,9 @@ class TrajectoryGeometry:
     link2base : (N, L, 4, 4) base_link ← link frames (computed on first use: the narrow phase
         and the monitor's distance along the path read a few).
     sphere_centers : (N, S, 3) m, base_link (a strided view of sphere-major storage).
-    link_box_min, link_box_max : (N, L, 3) m, box of each link's covering spheres.
-    block_box_min, block_box_max : (ceil(N / _BLOCK), L, 3) m, the same over blocks of
+    link_box_min, link_box_max : (L, 3, N) m, box of each link's covering spheres (component-
+        major, waypoints contiguous: the check's arrays run along the trajectory).
+    block_box_min, block_box_max : (L, 3, ceil(N / _BLOCK)) m, the same over blocks of
         _BLOCK consecutive waypoints.
     link_columns : (L, 4, 3, N) the link frames in column layout (kinematics.link_transforms).
     sphere_radii : (S,) m; link_sphere_slices : each link's spheres (RobotCollisionModel).
@@ -295,20 +296,15 @@ def prepare_trajectory(collision_model: RobotCollisionModel,
         link_centers, link_radii = by_sphere[spheres], radii[spheres, None, None]
         np.min(link_centers - link_radii, axis=0, out=box_min[link])
         np.max(link_centers + link_radii, axis=0, out=box_max[link])
-    box_min = np.ascontiguousarray(box_min.transpose(2, 0, 1))             # (N, L, 3)
-    box_max = np.ascontiguousarray(box_max.transpose(2, 0, 1))
     return TrajectoryGeometry(positions, by_sphere.transpose(2, 0, 1), box_min, box_max,
                               _per_block(box_min, np.minimum), _per_block(box_max, np.maximum), columns,
                               radii, collision_model.link_sphere_slices)
 
 
 def _per_block(values: np.ndarray, reduce: np.ufunc) -> np.ndarray:
-    """``reduce`` over blocks of _BLOCK consecutive rows: (N, ...) → (ceil(N / _BLOCK), ...)."""
-    full = len(values) // _BLOCK * _BLOCK
-    blocks = reduce.reduce(values[:full].reshape(-1, _BLOCK, *values.shape[1:]), axis=1)
-    if full == len(values):
-        return blocks
-    return np.concatenate([blocks, reduce.reduce(values[full:], axis=0)[None]])
+    """``reduce`` over blocks of _BLOCK consecutive waypoints (the last axis):
+    (..., N) → (..., ceil(N / _BLOCK))."""
+    return reduce.reduceat(values, np.arange(0, values.shape[-1], _BLOCK), axis=-1)
 
 
 def check_trajectory(collision_model: RobotCollisionModel,
@@ -393,9 +389,11 @@ def _checked_links(collision_model: RobotCollisionModel,
 
 
 class _Check:
-    """One run of check_trajectory. A triple (w, l, o) indexes the (W, Lc, O) arrays: waypoint
-    w counted from start_index, checked link l, obstacle o. Waypoints are grouped in blocks of
-    _BLOCK (trajectory-aligned) for the first, coarsest bound."""
+    """One run of check_trajectory. A triple (w, l, o) indexes the (O, Lc, W) arrays as
+    ``[o, l, w]`` (:func:`_at`): waypoint w counted from start_index, checked link l, obstacle
+    o; waypoints run along the last, contiguous axis, where numpy's element loops are long.
+    Waypoints are grouped in blocks of _BLOCK (trajectory-aligned) for the first, coarsest
+    bound."""
 
     def __init__(self, collision_model, trajectory, obstacles, links, start, stop, margin_m):
         self.model = collision_model
@@ -405,7 +403,7 @@ class _Check:
         self.start = start
         self.stop = stop
         self.margin_m = margin_m
-        shape = (stop - start, len(links), len(obstacles))
+        shape = (len(obstacles), len(links), stop - start)
         self.exact = np.full(shape, np.nan)         # fcl signed distance where computed
         self.refined = np.zeros(shape, dtype=bool)  # sphere bound done
         self.witness = {}
@@ -415,21 +413,21 @@ class _Check:
         self.first_block = start // _BLOCK
         last_block = (stop - 1) // _BLOCK + 1
         if obstacles:
-            self.obstacle_min = np.stack([o.aabb_min for o in obstacles])
-            self.obstacle_max = np.stack([o.aabb_max for o in obstacles])
-            # Component-major copies for the sphere bound, which runs over (3, rows) arrays.
-            self.obstacle_min_t = np.ascontiguousarray(self.obstacle_min.T)    # (3, O)
-            self.obstacle_max_t = np.ascontiguousarray(self.obstacle_max.T)
-            self.dop_offsets_t = np.stack([o.dop_offsets for o in obstacles], axis=1)  # (26, O)
+            # Component-major (3, O) boxes and (26, O) 26-DOP offsets.
+            self.obstacle_min = np.stack([o.aabb_min for o in obstacles], axis=1)
+            self.obstacle_max = np.stack([o.aabb_max for o in obstacles], axis=1)
+            self.dop_offsets = np.stack([o.dop_offsets for o in obstacles], axis=1)
             blocks = slice(self.first_block, last_block)
-            self.block_gap = _box_gap(trajectory.block_box_min[blocks][:, links, None],
-                                      trajectory.block_box_max[blocks][:, links, None],
-                                      self.obstacle_min, self.obstacle_max)
+            self.block_gap = _box_gap(                                             # (O, Lc, B)
+                trajectory.block_box_min[links][:, :, blocks].transpose(1, 0, 2)[:, None],
+                trajectory.block_box_max[links][:, :, blocks].transpose(1, 0, 2)[:, None],
+                self.obstacle_min[:, :, None, None], self.obstacle_max[:, :, None, None])
         else:
-            self.block_gap = np.zeros((last_block - self.first_block, len(links), 0))
+            self.block_gap = np.zeros((0, len(links), last_block - self.first_block))
         self.expanded = np.zeros(self.block_gap.shape, dtype=bool)
-        block_of_waypoint = (start + np.arange(stop - start)) // _BLOCK - self.first_block
-        self.bound = self.block_gap[block_of_waypoint]   # best lower bound known per triple
+        offset = start - self.first_block * _BLOCK
+        # Best lower bound known per triple, first its block's.
+        self.bound = np.repeat(self.block_gap, _BLOCK, axis=2)[:, :, offset:offset + stop - start]
         self._link_objects = {}     # (link, "convex" | "mesh") → fcl object, made on first use
         self._request = fcl.DistanceRequest(enable_nearest_points=True,
                                             enable_signed_distance=True)
@@ -441,23 +439,22 @@ class _Check:
         return self.trajectory.link_arc_m[self.start:self.stop][:, self.links]
 
     def run(self, stop_at_first: bool, exact_clearance: bool) -> CheckResult:
-        n_waypoints, _, n_obstacles = self.exact.shape
+        n_obstacles, _, n_waypoints = self.exact.shape
         colliding = self._decide(stop_at_first) if n_obstacles else np.zeros(n_waypoints, bool)
         first = int(np.argmax(colliding)) if colliding.any() else None
         checked = first + 1 if stop_at_first and first is not None else n_waypoints
         hits = [] if first is None else self._hits_at(first)
         if exact_clearance:
             link_min = self._link_min_clearances(checked)
-        exact = self.exact[:checked]
+        exact = self.exact[:, :, :checked]
         if n_obstacles:
-            # Over the obstacles first (the contiguous axis): a reduction over (0, 2) at once is
-            # several times slower. max(min(x), 0) = min(max(x, 0)).
-            pair_bound = np.maximum(np.where(np.isnan(exact), self.bound[:checked], exact)
-                                    .min(axis=2), 0.0)                       # (W, Lc)
-            waypoint_clearance = pair_bound.min(axis=1)
+            # max(min(x), 0) = min(max(x, 0)): clamp after the reduction over the obstacles.
+            pair_bound = np.maximum(np.where(np.isnan(exact), self.bound[:, :, :checked], exact)
+                                    .min(axis=0), 0.0)                       # (Lc, W)
+            waypoint_clearance = pair_bound.min(axis=0)
             waypoint_clearance[colliding[:checked]] = 0.0
             if not exact_clearance:
-                link_min = pair_bound.min(axis=0)
+                link_min = pair_bound.min(axis=1)
         else:
             waypoint_clearance = np.full(checked, np.inf)
             link_min = np.full(len(self.links), np.inf)
@@ -477,22 +474,21 @@ class _Check:
     def _decide(self, stop_at_first: bool) -> np.ndarray:
         """Colliding flag (W,) of every waypoint (up to the first one with stop_at_first)."""
         margin = self.margin_m
-        n_waypoints, _, n_obstacles = self.exact.shape
-        self._expand(np.argwhere(self.block_gap <= margin))
-        near = np.argwhere(self.bound <= margin)
+        n_obstacles, n_links, n_waypoints = self.exact.shape
+        self._expand(_triples(self.block_gap <= margin))
+        near = _triples(self.bound <= margin)
         self._refine(near, margin)
-        near = near[self.bound[tuple(near.T)] <= margin]
+        near = near[self.bound[_at(near)] <= margin]
         colliding = np.zeros(n_waypoints, dtype=bool)
         if len(near) == 0:
             return colliding
-        # One sweep per (link, obstacle) pair along its near waypoints (argwhere order is w).
-        near = near[np.argsort(near[:, 1] * n_obstacles + near[:, 2], kind="stable")]
-        keys = near[:, 1] * n_obstacles + near[:, 2]
-        _, group_starts = np.unique(keys, return_index=True)
-        groups = np.split(near, group_starts[1:])
+        # One sweep per (link, obstacle) pair along its near waypoints (_triples groups them by
+        # pair, waypoints ascending).
+        keys = near[:, 2] * n_links + near[:, 1]
+        groups = np.split(near, np.flatnonzero(np.diff(keys)) + 1)
         # With stop_at_first, sweep the pairs that come near earliest first: a hit found there
         # cuts the sweeps of the others.
-        groups.sort(key=lambda g: g[0, 0])
+        groups.sort(key=lambda g: (g[0, 0], g[0, 1] * n_obstacles + g[0, 2]))
         limit = n_waypoints
         for group in groups:
             if stop_at_first and group[0, 0] >= limit:
@@ -526,20 +522,22 @@ class _Check:
 
     def _expand(self, block_triples: np.ndarray) -> None:
         """Replace the block bound of the given (K, 3) block triples by waypoint box gaps."""
-        block_triples = block_triples[~self.expanded[tuple(block_triples.T)]]
+        block_triples = block_triples[~self.expanded[_at(block_triples)]]
         if len(block_triples) == 0:
             return
-        self.expanded[tuple(block_triples.T)] = True
+        self.expanded[_at(block_triples)] = True
         waypoints = ((self.first_block + block_triples[:, :1]) * _BLOCK + np.arange(_BLOCK)
                      - self.start)
-        valid = (waypoints >= 0) & (waypoints < self.exact.shape[0])
+        valid = (waypoints >= 0) & (waypoints < self.exact.shape[2])
         owner = np.nonzero(valid)[0]
         w, l, o = waypoints[valid], block_triples[owner, 1], block_triples[owner, 2]
-        boxes = (self.start + w) * self.trajectory.link_box_min.shape[1] + self.links[l]
-        gap = _box_gap(np.take(self.trajectory.link_box_min.reshape(-1, 3), boxes, axis=0),
-                       np.take(self.trajectory.link_box_max.reshape(-1, 3), boxes, axis=0),
-                       np.take(self.obstacle_min, o, axis=0), np.take(self.obstacle_max, o, axis=0))
-        self.bound[w, l, o] = np.maximum(self.bound[w, l, o], gap)
+        # (3, M) boxes gathered from the (L, 3, N) storage.
+        n_total = self.trajectory.link_box_min.shape[2]
+        boxes = (self.links[l] * 3 * n_total + self.start + w) + (np.arange(3) * n_total)[:, None]
+        gap = _box_gap(np.take(self.trajectory.link_box_min, boxes),
+                       np.take(self.trajectory.link_box_max, boxes),
+                       np.take(self.obstacle_min, o, axis=1), np.take(self.obstacle_max, o, axis=1))
+        self.bound[o, l, w] = np.maximum(self.bound[o, l, w], gap)
 
     def _refine(self, triples: np.ndarray, below_m: float | np.ndarray = np.inf) -> None:
         """Sphere bound of the given (K, 3) triples: ``max(box distance, 26-DOP distance) -
@@ -551,7 +549,7 @@ class _Check:
         planes everywhere). Spheres whose box bound already puts them beyond ``below_m`` (scalar
         or per triple) skip the planes as well: the triple's bound is then looser there but
         still above ``below_m``."""
-        unrefined = ~self.refined[tuple(triples.T)]
+        unrefined = ~self.refined[_at(triples)]
         triples = triples[unrefined]
         if len(triples) == 0:
             return
@@ -566,16 +564,14 @@ class _Check:
         centers = np.take(by_sphere.ravel(), spheres * 3 * n_total + self.start
                           + triples[row_triple, 0] + (np.arange(3) * n_total)[:, None])
         row_obstacle = triples[row_triple, 2]
-        gap = np.maximum(np.take(self.obstacle_min_t, row_obstacle, axis=1) - centers,
-                         centers - np.take(self.obstacle_max_t, row_obstacle, axis=1))
-        np.maximum(gap, 0.0, out=gap)
-        box_distance = np.sqrt(np.einsum("ir,ir->r", gap, gap))
+        box_distance = _box_gap(centers, centers, np.take(self.obstacle_min, row_obstacle, axis=1),
+                                np.take(self.obstacle_max, row_obstacle, axis=1))
         radii = np.take(self.model.sphere_radii, spheres)
         row_bound = box_distance - radii
 
         def with_planes(rows: np.ndarray) -> None:
             along = _DOP_DIRECTIONS @ np.take(centers, rows, axis=1)                # (26, R')
-            along -= np.take(self.dop_offsets_t, row_obstacle[rows], axis=1)
+            along -= np.take(self.dop_offsets, row_obstacle[rows], axis=1)
             row_bound[rows] = np.maximum(box_distance[rows], along.max(axis=0)) - radii[rows]
 
         box_min = np.minimum.reduceat(row_bound, row_starts)
@@ -588,17 +584,17 @@ class _Check:
         upper[row_triple[lowest]] = row_bound[lowest]
         with_planes(np.flatnonzero((row_bound < upper[row_triple])
                                    & (row_bound <= below_m[row_triple])))
-        index = tuple(triples.T)
+        index = _at(triples)
         self.bound[index] = np.maximum(self.bound[index],
                                        np.minimum.reduceat(row_bound, row_starts))
         self.refined[index] = True
 
     def _distance(self, triple: tuple[int, int, int]) -> float:
         """Exact signed distance of a triple (cached)."""
-        value = self.exact[triple]
+        w, l, o = triple
+        value = self.exact[o, l, w]
         if not np.isnan(value):
             return float(value)
-        w, l, o = triple
         link = self.links[l]
         obstacle = self.obstacles[o]
         link2base = self.trajectory.link2base[self.start + w, link]
@@ -615,8 +611,8 @@ class _Check:
             result = fcl.DistanceResult()
             distance = fcl.distance(self._link_object(link, "mesh"), obstacle.fcl_mesh,
                                     self._mesh_request, result)
-        self.exact[triple] = distance
-        self.bound[triple] = distance
+        self.exact[o, l, w] = distance
+        self.bound[o, l, w] = distance
         self.witness[triple] = np.array(result.nearest_points[0], dtype=float)
         return float(distance)
 
@@ -658,37 +654,39 @@ class _Check:
         only below the best so far, and every exact distance d at waypoint w bounding its
         pair's other waypoints by ``d - |arc - arc[w]|``."""
         n_links = self.exact.shape[1]
-        if self.exact.shape[2] == 0:
+        if self.exact.shape[0] == 0:
             return np.full(n_links, np.inf)
-        exact = self.exact[:checked]
+        exact = self.exact[:, :, :checked]
         known = ~np.all(np.isnan(exact), axis=(0, 2))
         best = np.full(n_links, np.inf)
         best[known] = np.maximum(np.nanmin(exact[:, known], axis=(0, 2)), 0.0)
         for l in np.flatnonzero(~known):
             best[l] = self._seed(l, checked)
         n_blocks = (self.start + checked - 1) // _BLOCK - self.first_block + 1
-        bound = self.bound[:checked]
+        bound = self.bound[:, :, :checked]
         while True:
             limit = (best - _CLEARANCE_TOLERANCE_M)[None, :, None]
-            self._expand(np.argwhere((self.block_gap[:n_blocks] < limit)
-                                     & ~self.expanded[:n_blocks]))
-            unrefined = np.argwhere((bound < limit) & ~self.refined[:checked])
+            self._expand(_triples((self.block_gap[:, :, :n_blocks] < limit)
+                                  & ~self.expanded[:, :, :n_blocks]))
+            unrefined = _triples((bound < limit) & ~self.refined[:, :, :checked])
             self._refine(unrefined, best[unrefined[:, 1]] - _CLEARANCE_TOLERANCE_M)
-            open_triples = np.argwhere((bound < limit) & np.isnan(exact))
+            open_triples = _triples((bound < limit) & np.isnan(exact))
             if len(open_triples) == 0:
                 return best
-            for k in np.argsort(bound[tuple(open_triples.T)]):
+            # Waypoint-major order, so that equal bounds are taken in a fixed order.
+            open_triples = open_triples[np.lexsort(open_triples.T[::-1])]
+            for k in np.argsort(bound[_at(open_triples)]):
                 w, l, o = open_triples[k]
-                if bound[w, l, o] < best[l] - _CLEARANCE_TOLERANCE_M:
+                if bound[o, l, w] < best[l] - _CLEARANCE_TOLERANCE_M:
                     d = self._distance((w, l, o))
                     best[l] = min(best[l], max(d, 0.0))
                     arc = self.arc[:checked, l]
-                    np.maximum(bound[:, l, o], d - np.abs(arc - arc[w]), out=bound[:, l, o])
+                    np.maximum(bound[o, l], d - np.abs(arc - arc[w]), out=bound[o, l])
 
     def _seed(self, l: int, checked: int) -> float:
         """A first clearance of link l: the exact distance of its most promising triple."""
         n_blocks = (self.start + checked - 1) // _BLOCK - self.first_block + 1
-        gaps = self.block_gap[:n_blocks, l]
+        gaps = self.block_gap[:, l, :n_blocks].T                                 # (B, O)
         b, o = np.unravel_index(np.argmin(gaps), gaps.shape)
         self._expand(np.array([[b, l, o]]))
         waypoints = np.arange(max(0, (self.first_block + b) * _BLOCK - self.start),
@@ -696,13 +694,13 @@ class _Check:
         triples = np.column_stack([waypoints, np.full(len(waypoints), l),
                                    np.full(len(waypoints), o)])
         self._refine(triples)
-        w = waypoints[np.argmin(self.bound[waypoints, l, o])]
+        w = waypoints[np.argmin(self.bound[o, l, waypoints])]
         return max(self._distance((int(w), l, int(o))), 0.0)
 
     def _hits_at(self, w: int) -> list[CollisionHit]:
         """Every colliding pair at waypoint w (exact), deepest first."""
         hits = []
-        for l, o in np.argwhere(self.bound[w] <= self.margin_m):
+        for l, o in np.argwhere(self.bound[:, :, w].T <= self.margin_m):
             d = self._distance((w, int(l), int(o)))
             if d <= self.margin_m:
                 hits.append(CollisionHit(
@@ -714,6 +712,18 @@ class _Check:
                 ))
         hits.sort(key=lambda h: h.distance_m)
         return hits
+
+
+def _triples(mask: np.ndarray) -> np.ndarray:
+    """(K, 3) triples (w, l, o) of the True entries of an (O, Lc, W) mask (or block triples
+    (b, l, o) of an (O, Lc, B) one), grouped by (o, l), w ascending."""
+    o, l, w = np.unravel_index(np.flatnonzero(mask), mask.shape)
+    return np.column_stack([w, l, o])
+
+
+def _at(triples: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Index of (K, 3) triples (w, l, o) into the (O, Lc, W) arrays."""
+    return triples[:, 2], triples[:, 1], triples[:, 0]
 
 
 @functools.lru_cache(maxsize=16)
@@ -742,10 +752,12 @@ def _link_planes_of(model, padding_m: float) -> list[tuple[np.ndarray, np.ndarra
 
 def _box_gap(a_min: np.ndarray, a_max: np.ndarray, b_min: np.ndarray,
              b_max: np.ndarray) -> np.ndarray:
-    """Euclidean gap between axis-aligned boxes (broadcast over leading axes, last axis 3)."""
+    """Euclidean gap between axis-aligned boxes, component-major: (3, ...) arrays broadcast
+    over the trailing axes → (...)."""
     gap = np.maximum(b_min - a_max, a_min - b_max)
     np.maximum(gap, 0.0, out=gap)
-    return np.sqrt(np.einsum("...i,...i->...", gap, gap))
+    gap *= gap
+    return np.sqrt(gap[0] + gap[1] + gap[2])
 
 
 @dataclass(frozen=True)
