@@ -239,8 +239,12 @@ class ToolBoxes:
 
     def placed(self, positions: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Box centres (N, J, 3) and axes (N, J, 3, 3) for TCP positions (N, 3) and rotations (N, 3, 3)."""
-        return (positions[:, None, :] + np.matmul(rotations, self.centers.T).transpose(0, 2, 1),
-                np.matmul(rotations[:, None], self.rotations[None]))
+        # As (N·3, 3) @ (3, J·…) products: one matrix product each, not N·J tiny ones.
+        n, j = len(rotations), len(self.centers)
+        rows = rotations.reshape(n * 3, 3)
+        centres = (rows @ self.centers.T).reshape(n, 3, j).transpose(0, 2, 1)
+        axes = (rows @ self.rotations.transpose(1, 0, 2).reshape(3, j * 3)).reshape(n, 3, j, 3).transpose(0, 2, 1, 3)
+        return positions[:, None, :] + centres, np.ascontiguousarray(axes)
 
 
 TCP_POINT = ToolBoxes(centers=np.zeros((1, 3)), rotations=np.eye(3)[None], half_extents=np.zeros((1, 3)))
@@ -294,22 +298,26 @@ def _separating_axes(centres: np.ndarray, axes: np.ndarray, half_extents: np.nda
     """
     m = len(centres)
     local = ((centres - box.center) @ box.box2base).T                         # (3, M)
-    tool = np.matmul(box.box2base.T, axes).transpose(1, 2, 0)                # (3 comp, 3 tool axis, M)
+    # (3 comp, 3 tool axis, M) by one product of the rotation with the axes side by side.
+    tool = (box.box2base.T @ axes.transpose(1, 2, 0).reshape(3, 3 * m)).reshape(3, 3, m)
     x, y, z = tool
-    zero, one, none = np.zeros((1, m)), np.ones((1, m)), np.zeros((3, m))
-    nearest = local - np.clip(local, -box.half_extents[:, None], box.half_extents[:, None])
     # Rows: e_x, e_y, e_z, the 3 tool axes t, e_x × t, e_y × t, e_z × t, nearest; per component.
-    unit_axes = np.stack([
-        np.concatenate([one, zero, zero, x, none, z, -y, nearest[0:1]]),
-        np.concatenate([zero, one, zero, y, -z, none, x, nearest[1:2]]),
-        np.concatenate([zero, zero, one, z, y, -x, none, nearest[2:3]]),
-    ])                                                                       # (3, 16, M)
+    unit_axes = np.zeros((3, _AXES, m))
+    for c in range(3):
+        unit_axes[c, c] = 1.0
+    unit_axes[:, 3:6] = tool
+    unit_axes[1, 6:9], unit_axes[2, 6:9] = -z, y
+    unit_axes[0, 9:12], unit_axes[2, 9:12] = z, -x
+    unit_axes[0, 12:15], unit_axes[1, 12:15] = -y, x
+    unit_axes[:, 15] = local - np.clip(local, -box.half_extents[:, None], box.half_extents[:, None])
     length = np.sqrt(np.sum(unit_axes[:, 6:] ** 2, axis=0))
     degenerate = length < 1e-9
     unit_axes[:, 6:] /= np.where(degenerate, 1.0, length)
     offset = _dot3(unit_axes, local[:, None])
-    reach = _dot3(np.abs(unit_axes), box.half_extents[:, None, None]) + sum(
-        np.abs(_dot3(unit_axes, tool[:, c, None])) * half_extents[:, c] for c in range(3))
+    # Each axis's projections on the 3 tool axes at once: (16, 3, M).
+    on_tool = np.abs(_dot3(unit_axes[:, :, None], tool[:, None]))
+    on_tool *= half_extents.T[None]
+    reach = _dot3(np.abs(unit_axes), box.half_extents[:, None, None]) + on_tool.sum(axis=1)
     reach[6:][degenerate] = np.inf
     return unit_axes, offset, reach
 
@@ -340,7 +348,7 @@ def _face_slab_meets(local: np.ndarray, width: np.ndarray, steps: np.ndarray) ->
         first = low if first is None else np.maximum(first, low, out=first)
         last = high if last is None else np.minimum(last, high, out=last)
     meets = (first < last + _ROUNDING_M) & (last > -_ROUNDING_M)
-    return meets.reshape(len(steps), *local.shape[1:]).any(axis=(0, 2))
+    return meets.reshape(len(steps), *local.shape[1:]).any(axis=0).any(axis=1)   # (one axis at a time: faster)
 
 
 def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -432,11 +440,17 @@ class Detours:
         return displacement, velocity
 
 
-def _smoothstep(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Quintic ramp 0 → 1 on [0, 1] (zero slope and curvature at both ends) and its slope."""
-    u = np.clip(u, 0.0, 1.0)
-    u2, rest = u * u, 1.0 - u
-    return u2 * u * (10.0 + u * (6.0 * u - 15.0)), 30.0 * u2 * rest * rest
+def _smoothstep(u: np.ndarray, slope: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Quintic ramp 0 → 1 on [0, 1] (zero slope and curvature at both ends) and its slope
+    (None unless asked for)."""
+    u = np.maximum(u, 0.0)
+    np.minimum(u, 1.0, out=u)
+    u2 = u * u
+    value = u2 * u * (10.0 + u * (6.0 * u - 15.0))
+    if not slope:
+        return value, None
+    rest = 1.0 - u
+    return value, 30.0 * u2 * rest * rest
 
 
 # Peak slope of the quintic ramp: a ramp of height A over T s peaks at 1.875 A / T.
@@ -532,7 +546,7 @@ class ClearanceField:
         # reach tests pass: they run on that stretch only (a sample of slack each side).
         lo, hi = np.searchsorted(t, [np.min(t_in - ramp_in), np.max(t_out + ramp_out)])
         moving = slice(max(int(lo) - 1, 0), int(hi) + 2)
-        shift = amplitude[:, None, None] * _plateau(t[moving], t_in, t_out, ramp_in, ramp_out)[0][..., None] \
+        shift = amplitude[:, None, None] * _plateau(t[moving], t_in, t_out, ramp_in, ramp_out, slope=False)[0][..., None] \
             * directions[:, None, :]
         keep = {"have no conflict-free profile": fitted,
                 "need more than max_detour_m": amplitude <= p.max_detour_m,
@@ -570,9 +584,10 @@ class ClearanceField:
             along = np.clip(projected, 0.0, self.params.max_detour_m)
             miss = np.sum(towards_box ** 2, axis=2)[..., None] - along * (2.0 * projected - along)
             radius = _norm(box.half_extents) + tool_radius + math.sqrt(3.0) * margin[:, None]
-            in_sphere = (miss <= (radius * radius)[..., None]).any(axis=(1, 2))
-            in_faces = _face_slab_meets(local, face_reach + margin[:, None], directions @ box.box2base)
-            rows = np.flatnonzero(in_sphere & in_faces)
+            # The slab test only where the (cheaper) sphere test passes.
+            rows = np.flatnonzero((miss <= (radius * radius)[..., None]).any(axis=2).any(axis=1))
+            rows = rows[_face_slab_meets(local[:, rows], face_reach[:, rows] + margin[rows, None],
+                                         directions @ box.box2base)]
             if not len(rows):
                 continue
             unit_axes, offset, reach = _tool_bounds(self.tool, centres[rows], axes[rows], box)
@@ -616,7 +631,7 @@ def _norm(v: np.ndarray) -> np.ndarray:
 _FIT_PASSES = 12
 # The quintic ramp tabulated for its inverse.
 _RAMP_U = np.linspace(0.0, 1.0, 2001)
-_RAMP_S = _smoothstep(_RAMP_U)[0]
+_RAMP_S = _smoothstep(_RAMP_U, slope=False)[0]
 
 
 def _fit_profiles(t: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: int, last: int,
@@ -644,7 +659,7 @@ def _fit_profiles(t: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: in
     b = np.full(k, min(last + 1, len(t) - 1))
     # Only samples with an interval can conflict: work on those columns alone.
     meets = (entry < leave) & (leave > 0.0)
-    columns = np.flatnonzero(meets.any(axis=(0, 2)))
+    columns = np.flatnonzero(meets.any(axis=0).any(axis=1))     # one axis at a time: faster
     entry, leave, meets, tc = entry[:, columns], leave[:, columns], meets[:, columns], t[columns]
     # The plateau's own amplitude first: past every interval it runs into over first .. last
     # (on (K, columns · pairs) rows: reductions over one contiguous axis are the fast ones).
@@ -664,7 +679,7 @@ def _fit_profiles(t: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: in
         ramp = np.maximum(params.min_ramp_s, _RAMP_PEAK_SLOPE * amplitude / params.lateral_speed_m_s)
         ramp_in = np.minimum.reduce([ramp, cap_in, t[a]])
         ramp_out = np.minimum.reduce([ramp, cap_out, t_end - t[b]])
-        r = amplitude[:, None] * _plateau(tc, t[a], t[b], ramp_in, ramp_out)[0]
+        r = amplitude[:, None] * _plateau(tc, t[a], t[b], ramp_in, ramp_out, slope=False)[0]
         inside = meets & (entry < r[..., None]) & (r[..., None] < leave)
         bad = inside.any(axis=2)
         if not bad.any():
@@ -702,18 +717,18 @@ def _settle_ramp(steeper: np.ndarray, columns: np.ndarray, end: np.ndarray, cap:
 
 
 def _plateau(times_s: np.ndarray, t_in: np.ndarray, t_out: np.ndarray, ramp_in: np.ndarray,
-             ramp_out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+             ramp_out: np.ndarray, slope: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Window (K, N) that is 1 on [t_in, t_out] with quintic ramps of ramp_in before and
-    ramp_out after, and its time derivative (K, N) per second.
+    ramp_out after, and its time derivative (K, N) per second (None unless asked for).
 
     The ramps are clipped to [0, 1] outside their spans and t_in ≤ t_out, so the window is the
     rise minus the fall and the slope the rise's minus the fall's, at every sample."""
     t = times_s[None, :]
     rise_span = np.maximum(ramp_in, 1e-12)[:, None]
     fall_span = np.maximum(ramp_out, 1e-12)[:, None]
-    rise, rise_slope = _smoothstep((t - (t_in - ramp_in)[:, None]) / rise_span)
-    fall, fall_slope = _smoothstep((t - t_out[:, None]) / fall_span)
-    return rise - fall, rise_slope / rise_span - fall_slope / fall_span
+    rise, rise_slope = _smoothstep((t - (t_in - ramp_in)[:, None]) / rise_span, slope)
+    fall, fall_slope = _smoothstep((t - t_out[:, None]) / fall_span, slope)
+    return rise - fall, (rise_slope / rise_span - fall_slope / fall_span) if slope else None
 
 
 class ThesisField:
