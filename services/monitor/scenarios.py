@@ -91,7 +91,7 @@ class Report:
     min_clearance_m: float | None
     contacts: int
     contact_links: list[str]
-    replans: int
+    replans: int  # avoiding trajectories the bridge executed
     states: list[str]
     stop_latency_ms: float | None
     avoid_latency_ms: float | None
@@ -290,7 +290,6 @@ class ScenarioRunner:
         self.execute(dataclasses.replace(self.demo, id=scenario.name), scenario.mode)
         timeout_s = timeout_s or (self.demo.times[-1] * 3 + 15.0)
         states_seen: list[str] = []
-        replans = 0
         notes: list[str] = []
         finished = False
         ctx = RunContext(self, scenario.name, t0, states_seen)
@@ -298,8 +297,6 @@ class ScenarioRunner:
             self._latest_state()
             while (st := self.status.get(timeout_s=0)) is not None:
                 if not states_seen or states_seen[-1] != st.state:
-                    if st.state == "avoiding" and states_seen and states_seen[-1] == "replanning":
-                        replans += 1
                     states_seen.append(st.state)
                     ctx.state_since = time.monotonic()
             if scenario.during(ctx):
@@ -314,10 +311,13 @@ class ScenarioRunner:
             notes.append(f"timed out after {timeout_s:.0f} s")
             self.monitor_command("stop")  # hold the arm; the next run replaces this one
         self._recording = False
-        return self._report(scenario, finished, states_seen, replans, notes, time.monotonic() - t0, ctx)
+        return self._report(scenario, finished, states_seen, notes, time.monotonic() - t0, ctx)
 
-    def _report(self, scenario, finished, states_seen, replans, notes, duration_s, ctx) -> Report:
+    def _report(self, scenario, finished, states_seen, notes, duration_s, ctx) -> Report:
         executed = [s for s in self._recorded]
+        # Replans as the bridge executed them (a status sequence can skip the short-lived
+        # "avoiding" between a plan's answer and the next check).
+        replans = len({s.trajectory_id for s in executed if "~avoid" in s.trajectory_id})
         q = np.array([s.position for s in executed]) if executed else self.demo.positions[:1]
         final_tcp = kinematics.tcp_poses(self.model, q[-1])
         goal_error = float(np.linalg.norm(final_tcp[:3] - self.demo_tcp[-1, :3]))
