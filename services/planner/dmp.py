@@ -211,15 +211,16 @@ def basis_count(tau_s: float, params: DMPParams) -> int:
 
 @functools.lru_cache(maxsize=16)
 def _cached_design(x_bytes: bytes, n_basis: int, alpha_x: float) -> tuple[scipy.sparse.csr_array, np.ndarray]:
-    """The band of :func:`_gaussian_band` as a sparse (B, N) matrix Ψᵀ, and its row sums
-    Σₙ ψᵢ(xₙ) (B,): the locally weighted regression's numerators are one product Ψᵀ f and the
-    forcing term one product Ψ w. Cached by the phases' values (the planner learns and rolls
+    """The band of :func:`_gaussian_band` as a sparse (N, B) matrix Ψ, and its column sums
+    Σₙ ψᵢ(xₙ) (B,): the forcing term is one product Ψ w and the locally weighted regression's
+    numerators one product Ψᵀ f. Cached by the phases' values (the planner learns and rolls
     out on the same grids request after request); shared, so not to be modified."""
     x = np.frombuffer(x_bytes, dtype=float)
     index, psi = _gaussian_band(x, n_basis, alpha_x)
-    samples = np.broadcast_to(np.arange(len(x))[:, None], index.shape)
-    # Clipped duplicates carry ψ = 0 and are summed into their genuine entry.
-    design = scipy.sparse.csr_array((psi.ravel(), (index.ravel(), samples.ravel())), shape=(n_basis, len(x)))
+    # Row n holds its band as it is (the clipped duplicates carry ψ = 0; products sum them).
+    band = index.shape[1]
+    design = scipy.sparse.csr_array((psi.ravel(), index.ravel(), np.arange(0, band * len(x) + 1, band)),
+                                    shape=(len(x), n_basis))
     den = np.bincount(index.ravel(), weights=psi.ravel(), minlength=n_basis)
     den.setflags(write=False)
     return design, den
@@ -277,7 +278,7 @@ def forcing(x: np.ndarray, weights: np.ndarray, params: DMPParams) -> np.ndarray
     if params.basis == "gaussian":
         x = np.ascontiguousarray(x, dtype=float)
         design, _ = _cached_design(x.tobytes(), n_basis, params.alpha_x)
-        return (design.T @ weights) * gate(x, params)[:, None]
+        return (design @ weights) * gate(x, params)[:, None]
     return (_fourier_features(x, n_basis) * gate(x, params)[:, None]) @ weights
 
 
@@ -293,7 +294,7 @@ def _fit(x: np.ndarray, target: np.ndarray, n_basis: int, params: DMPParams) -> 
         # of target ≈ wᵢ; the normalised activations blend these local fits.
         x = np.ascontiguousarray(x, dtype=float)
         design, den = _cached_design(x.tobytes(), n_basis, params.alpha_x)
-        return (design @ target) / (den + params.ridge * max(float(den.max()), 1e-300))[:, None]
+        return (design.T @ target) / (den + params.ridge * max(float(den.max()), 1e-300))[:, None]
     phi = _fourier_features(x, n_basis)
     gram = phi.T @ phi
     gram[np.diag_indices_from(gram)] += params.ridge * max(float(np.trace(gram)), 1e-300)

@@ -328,10 +328,12 @@ def _face_bounds(centres: np.ndarray, axes: np.ndarray, half_extents: np.ndarray
     at every step: centres (M, J, 3), axes (M, J, 3, 3), half_extents (J, 3) → the centre
     offsets (3, M, J) in the obstacle's frame and the reaches (3, M, J) along its axes
     (component-major, as :func:`_separating_axes`)."""
+    m, j = centres.shape[:2]
     local = ((centres - box.center) @ box.box2base).transpose(2, 0, 1)
-    tool = np.abs(np.matmul(box.box2base.T, axes))          # (M, J, 3 obstacle axis, 3 tool axis)
-    reach = (tool @ half_extents[:, :, None])[..., 0].transpose(2, 0, 1) + box.half_extents[:, None, None]
-    return local, reach
+    # (3 obstacle axis, M, J, 3 tool axis), by one product with the axes side by side.
+    tool = np.abs(box.box2base.T @ axes.transpose(2, 0, 1, 3).reshape(3, m * j * 3)).reshape(3, m, j, 3)
+    tool *= half_extents[None, None]
+    return local, tool.sum(axis=3) + box.half_extents[:, None, None]
 
 
 def _face_slab_meets(local: np.ndarray, width: np.ndarray, steps: np.ndarray) -> np.ndarray:
