@@ -575,7 +575,9 @@ class _Check:
             row_bound[rows] = np.maximum(box_distance[rows], along.max(axis=0)) - radii[rows]
 
         box_min = np.minimum.reduceat(row_bound, row_starts)
-        below_m = np.broadcast_to(below_m, unrefined.shape)[unrefined]
+        below_m = np.asarray(below_m, dtype=float)
+        if below_m.ndim:
+            below_m = below_m[unrefined]
         lowest = np.flatnonzero(row_bound == box_min[row_triple])
         lowest = lowest[np.r_[True, row_triple[lowest[1:]] != row_triple[lowest[:-1]]]]
         lowest = lowest[box_min <= below_m]
@@ -583,7 +585,8 @@ class _Check:
         upper = np.full(len(triples), -np.inf)
         upper[row_triple[lowest]] = row_bound[lowest]
         with_planes(np.flatnonzero((row_bound < upper[row_triple])
-                                   & (row_bound <= below_m[row_triple])))
+                                   & (row_bound <= (below_m[row_triple] if below_m.ndim
+                                                    else below_m))))
         index = _at(triples)
         self.bound[index] = np.maximum(self.bound[index],
                                        np.minimum.reduceat(row_bound, row_starts))
@@ -794,8 +797,8 @@ def _hull_planes(vertices: np.ndarray, faces: np.ndarray) -> _HullPlanes | None:
     degenerate = norms <= 0.0
     normals /= np.where(degenerate, 1.0, norms)[:, None]
     # The vertex mean is inside a convex hull.
-    inward = np.einsum("fi,fi->f", normals, vertices.mean(axis=0) - a) > 0.0
-    normals *= np.where(inward, -1.0, 1.0)[:, None]
+    inward = np.einsum("fi,fi->f", normals, vertices.sum(axis=0) / n_vertices - a) > 0.0
+    np.negative(normals, out=normals, where=inward[:, None])
     offsets = (vertices @ normals.T).max(axis=0)
     slack = offsets - np.einsum("fi,fi->f", normals, a)
     is_hull = bool(n_faces == 2 * n_vertices - 4 and not degenerate.any()
