@@ -759,7 +759,7 @@ class CartesianDMP:
         start_pose = _vector("start_pose", start_pose, 7)
         goal_pose = _vector("goal_pose", goal_pose, 7)
         goal_q = quat_normalize(goal_pose[3:])
-        e0 = quat_log_continuous(quat_multiply(quat_normalize(start_pose[3:])[None], quat_conjugate(goal_q))[0][None],
+        e0 = quat_log_continuous(_times_quat(start_pose[None, 3:], quat_conjugate(goal_q)),
                                  reference=self.demo_start_rotvec)[0]
         start = np.concatenate([start_pose[:3], e0])
         goal = np.concatenate([goal_pose[:3], np.zeros(3)])

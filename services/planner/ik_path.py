@@ -76,6 +76,8 @@ def slowed_times(times_s: np.ndarray, scales: np.ndarray, rate_per_s: float = SC
     # the limit (the bridge refuses a step above it).
     need = np.maximum(scales * (1.0 + 1e-9), 1.0)
     t = np.asarray(times_s, dtype=float)
+    if not np.any(need > 1.0):      # nothing to slow down: the factor is 1 everywhere
+        return t.copy()
     ahead = np.maximum.accumulate(need + rate_per_s * t) - rate_per_s * t
     behind = np.maximum.accumulate((need - rate_per_s * t)[::-1])[::-1] + rate_per_s * t
     factor = np.maximum(ahead, behind)

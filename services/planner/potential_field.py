@@ -540,10 +540,10 @@ class ClearanceField:
             return Detours.none(times_s)
         chord = at[min(met[-1] + 1, len(at) - 1)] - at[max(met[0] - 1, 0)]
         directions = _normal_directions(chord, int(p.directions))
-        entry, leave = self._intervals(faces, centres, axes, margin, directions)
+        rows, entry, leave = self._intervals(faces, centres, axes, margin, directions)
         t = times_s[samples]
         amplitude, t_in, t_out, ramp_in, ramp_out, fitted = _fit_profiles(
-            t, entry, leave, met[0], met[-1], p, float(times_s[-1]))
+            t, rows, entry, leave, met[0], met[-1], p, float(times_s[-1]))
         # Outside every candidate's ramps and plateau the shift is zero, where the table and
         # reach tests pass: they run on that stretch only (a sample of slack each side).
         lo, hi = np.searchsorted(t, [np.min(t_in - ramp_in), np.max(t_out + ramp_out)])
@@ -564,9 +564,10 @@ class ClearanceField:
                        np.stack([ramp_in[order], ramp_out[order]], axis=1), dropped)
 
     def _intervals(self, faces, centres: np.ndarray, axes: np.ndarray, margin: np.ndarray,
-                   directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Displacements (entry, leave) along each direction (K, 3) that bring the tool within
-        the margin (M,) of each obstacle at each sample: (K, M, B·J) for B obstacles and J tool
+        the margin (M,) of each obstacle at the samples that can have one: those samples (R,)
+        (increasing indices into the M), and entry, leave (K, R, B·J) for B obstacles and J tool
         boxes (centres (M, J, 3), axes (M, J, 3, 3); faces: :func:`_face_bounds` per obstacle),
         entry ≥ leave where none does.
 
@@ -576,9 +577,8 @@ class ClearanceField:
         face axes alone leave an interval at a positive displacement (the 16 axes' interval lies
         inside theirs), are computed; the rest have none the profile fit could meet.
         """
-        k, (m, j) = len(directions), centres.shape[:2]
-        entry = np.full((k, m, len(self.boxes) * j), np.inf)
-        leave = np.full_like(entry, -np.inf)
+        k, j = len(directions), centres.shape[1]
+        per_box = []
         tool_radius = _norm(self.tool.half_extents)
         for b, ((local, face_reach), box) in enumerate(zip(faces, self.boxes)):
             towards_box = box.center - centres                                     # (M, J, 3)
@@ -602,10 +602,17 @@ class ClearanceField:
             centre = step * -offset
             half_width = np.abs(step, out=step)
             half_width *= reach + margin[rows]
+            per_box.append((b, rows, np.subtract(centre, half_width).max(axis=1).transpose(0, 2, 1),
+                            np.add(centre, half_width, out=centre).min(axis=1).transpose(0, 2, 1)))
+        samples = np.unique(np.concatenate([rows for _, rows, _, _ in per_box])) if per_box else np.zeros(0, int)
+        entry = np.full((k, len(samples), len(self.boxes) * j), np.inf)
+        leave = np.full_like(entry, -np.inf)
+        for b, rows, box_entry, box_leave in per_box:
+            at = slice(None) if len(rows) == len(samples) else np.searchsorted(samples, rows)
             pairs = slice(b * j, (b + 1) * j)
-            entry[:, rows, pairs] = np.subtract(centre, half_width).max(axis=1).transpose(0, 2, 1)
-            leave[:, rows, pairs] = np.add(centre, half_width, out=centre).min(axis=1).transpose(0, 2, 1)
-        return entry, leave
+            entry[:, at, pairs] = box_entry
+            leave[:, at, pairs] = box_leave
+        return samples, entry, leave
 
     def _above_floor(self, centres: np.ndarray, axes: np.ndarray, shift: np.ndarray) -> np.ndarray:
         """(K,) no sample takes the tool's lowest corner below the table, or lower than the free
@@ -617,7 +624,7 @@ class ClearanceField:
     def _within_reach(self, positions: np.ndarray, rotations: np.ndarray, shift: np.ndarray) -> np.ndarray:
         """(K,) no sample takes the wrist further out of the reach than the free rollout."""
         reach = self.reach
-        wrist = positions + rotations @ reach.wrist_in_tcp - reach.centre
+        wrist = positions + (rotations.reshape(-1, 3) @ reach.wrist_in_tcp).reshape(-1, 3) - reach.centre
         moved = wrist + shift
         outer = _norm(moved) <= np.maximum(reach.radius_m, _norm(wrist)) + 1e-9
         inner = _norm(moved[..., :2]) >= np.minimum(reach.inner_radius_m, _norm(wrist[:, :2])) - 1e-9
@@ -636,7 +643,7 @@ _RAMP_U = np.linspace(0.0, 1.0, 2001)
 _RAMP_S = _smoothstep(_RAMP_U, slope=False)[0]
 
 
-def _fit_profiles(t: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: int, last: int,
+def _fit_profiles(t: np.ndarray, rows: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: int, last: int,
                   params: FieldParams, t_end: float):
     """Plateau profiles r(t) = A w(t), one per direction, that lie in no interval at any sample.
 
@@ -648,8 +655,9 @@ def _fit_profiles(t: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: in
 
     Parameters
     ----------
-    t : (M,) sample times (s); entry, leave : (K, M, P) displacement intervals (entry ≥ leave:
-        none); t_end : end of the grid (s).
+    t : (M,) sample times (s); rows : (R,) increasing indices of the samples that may have an
+        interval; entry, leave : (K, R, P) their displacement intervals (entry ≥ leave: none);
+        t_end : end of the grid (s).
 
     Returns
     -------
@@ -661,8 +669,9 @@ def _fit_profiles(t: np.ndarray, entry: np.ndarray, leave: np.ndarray, first: in
     b = np.full(k, min(last + 1, len(t) - 1))
     # Only samples with an interval can conflict: work on those columns alone.
     meets = (entry < leave) & (leave > 0.0)
-    columns = np.flatnonzero(meets.any(axis=0).any(axis=1))     # one axis at a time: faster
-    entry, leave, meets, tc = entry[:, columns], leave[:, columns], meets[:, columns], t[columns]
+    keep = meets.any(axis=0).any(axis=1)     # one axis at a time: faster
+    columns = rows[keep]
+    entry, leave, meets, tc = entry[:, keep], leave[:, keep], meets[:, keep], t[columns]
     # The plateau's own amplitude first: past every interval it runs into over first .. last
     # (on (K, columns · pairs) rows: reductions over one contiguous axis are the fast ones).
     span = meets & ((columns >= a[0]) & (columns <= b[0]))[None, :, None]
