@@ -332,10 +332,11 @@ def _resample(times_s: np.ndarray, values: np.ndarray, params: DMPParams) -> tup
     padded = np.concatenate([out[0] - ramp[::-1] * v_start, out, out[-1] + ramp * v_end])
     if window >= 5:   # scipy's savgol_filter, with its coefficients computed once per window
         padded = scipy.ndimage.convolve1d(padded, _savgol_cubic(window), axis=0, mode="nearest")
-    vel = np.gradient(padded, step, axis=0)
-    acc = np.gradient(vel, step, axis=0)
-    inner = slice(pad, pad + n)
-    return grid, padded[inner], vel[inner], acc[inner]
+    # np.gradient's central differences, only where the inner samples need them (the padding
+    # keeps its one-sided ends away): vel at padded index i + 1, acc at i + 2.
+    vel = (padded[2:] - padded[:-2]) / (2.0 * step)
+    acc = (vel[2:] - vel[:-2]) / (2.0 * step)
+    return grid, padded[pad:pad + n], vel[pad - 1:pad - 1 + n], acc[pad - 2:pad - 2 + n]
 
 
 @functools.lru_cache(maxsize=64)
@@ -356,6 +357,11 @@ class _Discrete:
     gamma_a: np.ndarray  # (2,) weight of the input at the step start (first-order hold)
     gamma_b: np.ndarray  # (2,) weight of the input at the step end
     gamma_c: np.ndarray  # (2,) zero-order-hold weight of a coupling held over the step
+    # The recurrence as filters of the input a: common denominator (3,) and the numerators
+    # (3,) of the position and the velocity, the first-order hold included (see _respond).
+    denominator: np.ndarray
+    hold_pos: np.ndarray
+    hold_vel: np.ndarray
 
 
 @functools.lru_cache(maxsize=256)
@@ -367,7 +373,14 @@ def _discretise(stiffness: float, damping: float, tau_s: float, dt_s: float) -> 
     m[2, 3] = 1.0 / dt_s
     e = scipy.linalg.expm(m * dt_s)
     phi, g0, g1 = e[:2, :2], e[:2, 2], e[:2, 3]
-    return _Discrete(phi=phi, gamma_a=g0 - g1, gamma_b=g1, gamma_c=g0)
+    ga, gb = g0 - g1, g1
+    p = phi
+    # (I − Φ z⁻¹)⁻¹ = adj / det, applied to the hold Γb + Γa z⁻¹.
+    denominator = np.array([1.0, -(p[0, 0] + p[1, 1]), p[0, 0] * p[1, 1] - p[0, 1] * p[1, 0]])
+    hold_pos = np.convolve([1.0, -p[1, 1]], [gb[0], ga[0]]) + np.convolve([0.0, p[0, 1]], [gb[1], ga[1]])
+    hold_vel = np.convolve([0.0, p[1, 0]], [gb[0], ga[0]]) + np.convolve([1.0, -p[0, 0]], [gb[1], ga[1]])
+    return _Discrete(phi=phi, gamma_a=ga, gamma_b=gb, gamma_c=g0, denominator=denominator, hold_pos=hold_pos,
+                     hold_vel=hold_vel)
 
 
 def _propagate(disc: _Discrete, s0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
@@ -392,14 +405,9 @@ def _respond(disc: _Discrete, powers: np.ndarray, s0: np.ndarray, drive: np.ndar
     The first-order hold is a 2-tap FIR on the drive, merged into each output's numerator; the
     start enters as Φ^k (s_0 − Γb a_0), which removes the hold's term at k = 0.
     """
-    p, ga, gb = disc.phi, disc.gamma_a, disc.gamma_b
-    den = [1.0, -(p[0, 0] + p[1, 1]), p[0, 0] * p[1, 1] - p[0, 1] * p[1, 0]]
-    hold_pos, hold_vel = [gb[0], ga[0]], [gb[1], ga[1]]
-    num_pos = np.convolve([1.0, -p[1, 1]], hold_pos) + np.convolve([0.0, p[0, 1]], hold_vel)
-    num_vel = np.convolve([0.0, p[1, 0]], hold_pos) + np.convolve([1.0, -p[0, 0]], hold_vel)
-    lf = scipy.signal.lfilter
-    states = np.stack([lf(num_pos, den, drive, axis=0), lf(num_vel, den, drive, axis=0)], axis=1)
-    states += np.einsum("kij,jd->kid", powers, s0 - np.outer(gb, drive[0]))
+    lf, den = scipy.signal.lfilter, disc.denominator
+    states = np.stack([lf(disc.hold_pos, den, drive, axis=0), lf(disc.hold_vel, den, drive, axis=0)], axis=1)
+    states += (powers.reshape(-1, 2) @ (s0 - np.outer(disc.gamma_b, drive[0]))).reshape(states.shape)
     return states
 
 
@@ -775,7 +783,7 @@ class CartesianDMP:
         quats = _times_quat(quat_exp(e), goal_q)            # unit: a product of unit quaternions
         quats *= np.where(quats[:, 3:] < 0.0, -1.0, 1.0)     # scalar part ≥ 0, as quat_normalize
         return _FreeCartesian(free.times_s, free.states, free.n_main, free.disc, goal, quats,
-                              np.linalg.norm(e, axis=1))
+                              np.sqrt(np.einsum("ni,ni->n", e, e)))
 
 
     def _rotvec_rate(self, start_quat: np.ndarray, goal_quat: np.ndarray, e0: np.ndarray,
