@@ -541,7 +541,7 @@ class _Check:
 
     def _refine(self, triples: np.ndarray, below_m: float | np.ndarray = np.inf) -> None:
         """Sphere bound of the given (K, 3) triples: ``max(box distance, 26-DOP distance) -
-        radius`` minimised over the link's spheres.
+        radius`` minimised over the link's spheres, link by link on (S_l, K_l) arrays.
 
         The 26-DOP planes run only where they can lower that minimum: first for each triple's
         sphere of smallest box bound, then for the spheres whose box bound lies below what that
@@ -553,43 +553,38 @@ class _Check:
         triples = triples[unrefined]
         if len(triples) == 0:
             return
-        counts = self.sphere_count[triples[:, 1]]
-        row_triple = np.repeat(np.arange(len(triples)), counts)
-        row_starts = np.cumsum(counts) - counts
-        spheres = (self.first_sphere[triples[row_triple, 1]]
-                   + np.arange(len(row_triple)) - row_starts[row_triple])
-        # (3, R) centres gathered from the sphere- and component-major (S, 3, N) storage.
-        by_sphere = np.ascontiguousarray(self.trajectory.sphere_centers.transpose(1, 2, 0))
-        n_total = by_sphere.shape[2]
-        centers = np.take(by_sphere.ravel(), spheres * 3 * n_total + self.start
-                          + triples[row_triple, 0] + (np.arange(3) * n_total)[:, None])
-        row_obstacle = triples[row_triple, 2]
-        box_distance = _box_gap(centers, centers, np.take(self.obstacle_min, row_obstacle, axis=1),
-                                np.take(self.obstacle_max, row_obstacle, axis=1))
-        radii = np.take(self.model.sphere_radii, spheres)
-        row_bound = box_distance - radii
-
-        def with_planes(rows: np.ndarray) -> None:
-            along = _DOP_DIRECTIONS @ np.take(centers, rows, axis=1)                # (26, R')
-            along -= np.take(self.dop_offsets, row_obstacle[rows], axis=1)
-            row_bound[rows] = np.maximum(box_distance[rows], along.max(axis=0)) - radii[rows]
-
-        box_min = np.minimum.reduceat(row_bound, row_starts)
         below_m = np.asarray(below_m, dtype=float)
-        if below_m.ndim:
-            below_m = below_m[unrefined]
-        lowest = np.flatnonzero(row_bound == box_min[row_triple])
-        lowest = lowest[np.r_[True, row_triple[lowest[1:]] != row_triple[lowest[:-1]]]]
-        lowest = lowest[box_min <= below_m]
-        with_planes(lowest)
-        upper = np.full(len(triples), -np.inf)
-        upper[row_triple[lowest]] = row_bound[lowest]
-        with_planes(np.flatnonzero((row_bound < upper[row_triple])
-                                   & (row_bound <= (below_m[row_triple] if below_m.ndim
-                                                    else below_m))))
+        below_m = below_m[unrefined] if below_m.ndim else np.full(len(triples), below_m)
+        by_sphere = self.trajectory.sphere_centers.transpose(1, 2, 0)          # (S, 3, N)
+        w, l, o = triples.T
+        triple_bound = np.empty(len(triples))
+        for link in np.unique(l):
+            mine = np.flatnonzero(l == link)
+            first = self.first_sphere[link]
+            spheres = slice(first, first + self.sphere_count[link])
+            centers = by_sphere[spheres][:, :, self.start + w[mine]]            # (S_l, 3, K_l)
+            obstacle = o[mine]
+            box_distance = _box_gap(centers.transpose(1, 0, 2), centers.transpose(1, 0, 2),
+                                    np.take(self.obstacle_min, obstacle, axis=1)[:, None],
+                                    np.take(self.obstacle_max, obstacle, axis=1)[:, None])
+            radii = self.model.sphere_radii[spheres, None]
+            bound = box_distance - radii                                        # (S_l, K_l)
+
+            def with_planes(sphere: np.ndarray, triple: np.ndarray) -> None:
+                along = _DOP_DIRECTIONS @ centers[sphere, :, triple].T          # (26, R)
+                along -= np.take(self.dop_offsets, obstacle[triple], axis=1)
+                bound[sphere, triple] = (np.maximum(box_distance[sphere, triple],
+                                                    along.max(axis=0)) - radii[sphere, 0])
+
+            lowest = np.argmin(bound, axis=0)
+            todo = np.flatnonzero(bound[lowest, np.arange(len(mine))] <= below_m[mine])
+            with_planes(lowest[todo], todo)
+            upper = np.full(len(mine), -np.inf)
+            upper[todo] = bound[lowest[todo], todo]
+            with_planes(*np.nonzero((bound < upper) & (bound <= below_m[mine])))
+            triple_bound[mine] = bound.min(axis=0)
         index = _at(triples)
-        self.bound[index] = np.maximum(self.bound[index],
-                                       np.minimum.reduceat(row_bound, row_starts))
+        self.bound[index] = np.maximum(self.bound[index], triple_bound)
         self.refined[index] = True
 
     def _distance(self, triple: tuple[int, int, int]) -> float:
