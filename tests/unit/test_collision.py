@@ -224,6 +224,35 @@ def test_faces_that_are_not_the_hull_are_rebuilt():
     assert len(prepare_obstacles([flat])[0].faces) > 0
 
 
+def test_faces_with_a_bad_index_are_rebuilt_and_check_alike(model, collision_model,
+                                                          demo_positions):
+    tcp = kinematics.tcp_transforms(model, demo_positions)[:, :3, 3]
+    box = box_obstacle(6, tcp[120], 0.1)
+    broken_faces = np.array(box.faces)
+    broken_faces[0, 0] = len(box.vertices)                  # not a vertex
+    broken = types.SimpleNamespace(id=6, vertices=box.vertices, faces=broken_faces)
+    rebuilt = prepare_obstacles([broken])[0]
+    assert len(rebuilt.faces) == 2 * len(rebuilt.vertices) - 4 == 12
+    assert rebuilt.faces.max() < len(rebuilt.vertices)
+    assert np.max(rebuilt.vertices @ rebuilt.plane_normals.T - rebuilt.plane_offsets) <= 1e-12
+    expected = check_trajectory(collision_model, demo_positions, [box], stop_at_first=False)
+    result = check_trajectory(collision_model, demo_positions, [broken], stop_at_first=False)
+    assert result.first_hit.index == expected.first_hit.index
+    assert np.array_equal(result.colliding, expected.colliding)
+
+
+def test_only_obstacles_near_the_arm_build_their_hull(model, collision_model, demo_positions):
+    tcp = kinematics.tcp_transforms(model, demo_positions)[:, :3, 3]
+    near, far = prepare_obstacles([box_obstacle(1, tcp[120], 0.1),
+                                   box_obstacle(2, [0.0, -0.45, 0.75], 0.1)])
+    result = check_trajectory(collision_model, demo_positions, [near, far], stop_at_first=False)
+    alone = check_trajectory(collision_model, demo_positions, [near], stop_at_first=False)
+    assert np.array_equal(result.colliding, alone.colliding) and result.colliding.any()
+    # The hull (faces, planes, fcl object) is checked and built on first use: the narrow phase.
+    assert "_hull" in vars(near) and "fcl_object" in vars(near)
+    assert "_hull" not in vars(far) and "fcl_object" not in vars(far)
+
+
 def test_point_clearance_matches_a_box(collision_model):
     box = box_obstacle(1, [0.3, 0.2, 0.1], 0.2)          # spans [0.2, 0.4] × [0.1, 0.3] × [0, 0.2]
     points = np.array([[0.3, 0.2, 0.1], [0.3, 0.2, 0.35], [0.5, 0.4, 0.1], [0.25, 0.2, 0.1]])
@@ -250,4 +279,5 @@ def test_rejects_bad_input(collision_model, demo_positions):
     nan = box_vertices([0.1, 0.1, 0.1])
     nan[2, 1] = np.nan
     with pytest.raises(ValueError, match="obstacle 5: vertices contain NaN"):
-        prepare_obstacles([types.SimpleNamespace(id=5, vertices=nan, faces=np.zeros((0, 3), int))])
+        prepare_obstacles([box, types.SimpleNamespace(id=5, vertices=nan, faces=np.zeros((0, 3), int)),
+                           box_obstacle(6, [0.0, 0.3, 0.2], 0.1)])
