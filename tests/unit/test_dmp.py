@@ -7,6 +7,7 @@ import pytest
 
 from services.common.robot_model import load_robot
 from services.common.transforms import quat_angle_rad, quat_exp, quat_multiply
+from services.planner import dmp as dmp_module
 from services.planner.dmp import DMP, CartesianDMP, DMPParams, quat_log_continuous
 from services.planner.thesis_scenarios import load_demo
 
@@ -150,6 +151,45 @@ class _ConstantPush:
 
     def acceleration(self, x, v, step):
         return self.accel if step >= self.first else None
+
+
+@pytest.mark.parametrize("basis", ["gaussian", "fourier"])
+def test_free_rollout_is_the_step_by_step_recurrence(basis):
+    """The filtered free rollout equals s_{k+1} = Φ s_k + Γa a_k + Γb a_{k+1} stepped one by one
+    from a moving start to a new goal (the drive a: forcing term and Pastor shift, per K/τ²)."""
+    t, y = _minimum_jerk_demo()
+    params = DMPParams(stiffness=400.0, basis=basis)
+    dmp = DMP.learn(t, y, params)
+    start, goal, velocity = y[0] + [0.02, -0.01, 0.03], y[-1] + [0.05, 0.0, -0.02], np.array([0.1, -0.2, 0.05])
+    tau, dt = 4.0, 0.01
+    out = dmp.rollout(start, goal, tau, dt, start_velocity=velocity, settle_fraction=1.0)
+    disc = dmp_module._discretise(params.stiffness, params.damping_value, tau, dt)
+    x = dmp_module.phase(out.times_s, tau, params)
+    shift = (goal - start) - (dmp.demo_goal - dmp.demo_start)
+    drive = params.stiffness * (dmp_module.forcing(x, dmp.weights, params)
+                                - np.outer(x * dmp_module.gate(x, params), shift)) / tau**2
+    state = np.stack([start - goal, velocity])
+    expected = [state]
+    for k in range(len(out.times_s) - 1):
+        state = disc.phi @ state + np.outer(disc.gamma_a, drive[k]) + np.outer(disc.gamma_b, drive[k + 1])
+        expected.append(state)
+    expected = np.array(expected)
+    assert np.abs(out.positions - (expected[:, 0] + goal)).max() < 1e-12
+    assert np.abs(out.velocities - expected[:, 1]).max() < 1e-11
+
+
+def test_learning_on_a_repeated_grid_gives_the_same_weights():
+    """The band cached per phase grid: a second fit on the same grid, of other data, is the
+    same regression as on a fresh grid, and the shared band cannot be changed by a caller."""
+    t, y = _minimum_jerk_demo()
+    first = DMP.learn(t, y).weights
+    other = DMP.learn(t, 2.0 * y).weights
+    dmp_module._cached_design.cache_clear()
+    assert np.array_equal(DMP.learn(t, 2.0 * y).weights, other)
+    assert np.abs(other - 2.0 * first).max() < 1e-12 * np.abs(first).max()
+    _, den = dmp_module._cached_design(np.array([1.0, 0.5, 0.1]).tobytes(), 4, 4.6)
+    with pytest.raises(ValueError):
+        den[0] = 1.0
 
 
 @pytest.mark.parametrize("hold_steps", [1, 3])
