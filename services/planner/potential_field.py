@@ -737,9 +737,12 @@ def _plateau(times_s: np.ndarray, t_in: np.ndarray, t_out: np.ndarray, ramp_in: 
     t = times_s[None, :]
     rise_span = np.maximum(ramp_in, 1e-12)[:, None]
     fall_span = np.maximum(ramp_out, 1e-12)[:, None]
-    rise, rise_slope = _smoothstep((t - (t_in - ramp_in)[:, None]) / rise_span, slope)
-    fall, fall_slope = _smoothstep((t - t_out[:, None]) / fall_span, slope)
-    return rise - fall, (rise_slope / rise_span - fall_slope / fall_span) if slope else None
+    # Both ramps in one pass: rows 0 .. K−1 rise, K .. 2K−1 fall.
+    k = len(t_in)
+    ramps, slopes = _smoothstep(np.concatenate([(t - (t_in - ramp_in)[:, None]) / rise_span,
+                                                (t - t_out[:, None]) / fall_span]), slope)
+    window = ramps[:k] - ramps[k:]
+    return window, (slopes[:k] / rise_span - slopes[k:] / fall_span) if slope else None
 
 
 class ThesisField:
