@@ -102,6 +102,9 @@ class MonitorConfig:
     splice_min_rate : float
         The hand-over point is no later than where the arm still moves at this share of the
         path's speed; when that leaves less than ``splice_lead_s``, the plan starts from rest.
+    first_plan_round_trip_s : float
+        Plan round trip assumed for the splice lead until one has been measured, s (a
+        simulated cell on a loaded 2-core machine plans in 20-60 ms).
     replan_dt_s : float
         Time step of the avoiding plans asked for, s; the rest of the path goes to the planner
         sampled no finer either. Twice the planner's default (0.01 s), a fifth of the
@@ -122,10 +125,12 @@ class MonitorConfig:
     splice_lead_s: float | None = 0.04
     splice_lead_max_s: float = 0.15
     splice_min_rate: float = 0.05
+    first_plan_round_trip_s: float = 0.06
     replan_dt_s: float = 0.02
 
     def __post_init__(self):
-        for name in ("trigger_distance_m", "perception_max_age_ms", "state_max_age_ms", "replan_retry_s", "replan_dt_s"):
+        for name in ("trigger_distance_m", "perception_max_age_ms", "state_max_age_ms", "replan_retry_s", "replan_dt_s",
+                     "first_plan_round_trip_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"monitor.{name}: expected > 0, got {getattr(self, name)}")
         for name in ("debounce_frames", "clear_frames_to_resume", "progress_window"):
@@ -268,9 +273,8 @@ class Executive:
         self._last_obstacles_stamp = -1
         self._splice: Splice | None = None
         self._plan_asked_ns = 0
-        # Plan round trips seen (s), for the splice lead; the first guess is a loaded 2-core
-        # machine's (a simulated cell on it plans in 20-60 ms).
-        self._plan_round_trips_s: collections.deque = collections.deque([0.06], maxlen=5)
+        # Plan round trips seen (s), for the splice lead (config.first_plan_round_trip_s until one is).
+        self._plan_round_trips_s: collections.deque = collections.deque(maxlen=5)
 
     # ----------------------------------------------------------------------------- requests
 
@@ -389,7 +393,7 @@ class Executive:
 
     def _avoid(self, inputs, run, js, obstacles) -> list:
         cfg = self.config
-        if not inputs.new_obstacles and self.state not in ("stopping", "replanning"):
+        if not inputs.new_obstacles and not self._acts_between_frames(inputs, js):
             return []  # decisions are per obstacle frame; states in between change nothing
         t0 = time.perf_counter()
         collision = checks.first_collision_ahead(
@@ -574,7 +578,8 @@ class Executive:
         # the arm there sooner). The state's stamp is the bridge's clock (the simulator's runs
         # behind the wall clock when it lags), so it is not compared with now.
         s_now, rate_now = js.trajectory_time_s, js.trajectory_rate
-        wanted_s = min(max(1.5 * max(self._plan_round_trips_s) + 2 * self.follower.control_period_s, cfg.splice_lead_s),
+        round_trip_s = max(self._plan_round_trips_s, default=cfg.first_plan_round_trip_s)
+        wanted_s = min(max(1.5 * round_trip_s + 2 * self.follower.control_period_s, cfg.splice_lead_s),
                        cfg.splice_lead_max_s)
         # As far along the predicted stop as wanted, but no later than where the arm still
         # moves at splice_min_rate: a plan that comes sooner than feared is still in time.
@@ -639,6 +644,14 @@ class Executive:
     def _moving(self, js: schemas.JointState) -> bool:
         """Executing, or about to: a paused arm with a splice pending starts at the hand-over."""
         return js.mode == "executing" or (self._splice is not None and self._awaiting == "execute")
+
+    def _acts_between_frames(self, inputs: Inputs, js: schemas.JointState) -> bool:
+        """A joint state alone can move the avoidance on only when a stopping arm has come to
+        rest or a plan retry has fallen due (the check is skipped otherwise: it would run at
+        the bridge's rate while a plan is awaited, taking the CPU from the plan)."""
+        if self.state == "stopping":
+            return self._awaiting != "stop" and self._at_rest(js)
+        return self.state == "replanning" and self._awaiting != "plan" and inputs.now_ns >= self._next_plan_ns
 
     def _at_rest(self, js: schemas.JointState) -> bool:
         """Stopped and no longer decelerating (the bridge reports paused at once)."""

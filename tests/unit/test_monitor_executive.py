@@ -146,6 +146,25 @@ def test_tool_collision_ahead_stops_replans_from_the_measured_pose_and_executes(
     assert sent == ["execute"] and cell.ex.state == "avoiding" and "~avoid1" in cell.trajectory.id
 
 
+def test_while_a_plan_is_awaited_only_new_obstacle_frames_are_checked(world, monkeypatch):
+    from services.monitor import checks
+
+    cell = Cell(world, make(world))
+    _, _, demo, tcp = world
+    cell.obstacles = [box_at(tcp, len(demo.times) // 2)]
+    for _ in range(400):
+        if "stop" in cell.step(advance=5):
+            break
+    assert cell.step() == ["plan"] and cell.ex.state == "replanning"
+    calls = []
+    real_check = checks.first_collision_ahead
+    monkeypatch.setattr(checks, "first_collision_ahead", lambda *a, **k: calls.append(1) or real_check(*a, **k))
+    for _ in range(5):
+        assert cell.step(new_frame=False) == []  # joint states alone, at the bridge's rate
+    assert calls == [] and cell.ex.state == "replanning"
+    assert cell.step(new_frame=True) == [] and len(calls) == 1  # a new frame is still checked
+
+
 def test_other_link_collision_stops_then_resumes_when_clear(world):
     model, collision_model, demo, tcp = world
     cell = Cell(world, make(world, clear_frames_to_resume=3))

@@ -235,3 +235,27 @@ def test_the_real_planner_answers_a_box_dropped_ahead_with_a_splice_the_bridge_a
     executed = np.array([s.position for s in cell.states])
     check = collision.check_trajectory(collision_model, executed, collision.prepare_obstacles(cell.obstacles), margin_m=0.0)
     assert check.first_hit is None and check.min_clearance_m > 0.02
+
+
+def test_the_splice_lead_follows_the_measured_plan_round_trips_not_the_first_guess(world):
+    cell = BridgeCell(world, first_plan_round_trip_s=0.1)
+    place_box_ahead(cell, fraction=0.35)
+    cell.run_until_triggered()
+    asked_ns = cell.clock.now_ns()
+    guessed_lead_s = cell.ex._splice.lead_s
+    (request,) = cell.plan_requests
+    cell.tick()  # the planner answers in a control period or two
+    cell.obstacles = []
+    cell.answer(request)
+    round_trip_s = (cell.clock.now_ns() - asked_ns) * 1e-9 + 2 * PERIOD_NS * 1e-9  # an upper bound
+    while cell.states[-1].trajectory_id == "demo":
+        cell.frame()
+    place_box_ahead(cell, fraction=0.6)  # short of the goal
+    sent = len(cell.sent)
+    for _ in range(400):
+        cell.frame()
+        if any(c.action == "stop" for c in cell.sent[sent:]):
+            break
+    assert len(cell.plan_requests) == 2 and cell.ex._splice is not None, (cell.ex.state, cell.ex.stats.events, [c.action for c in cell.sent])
+    assert guessed_lead_s >= 1.5 * 0.08  # the guess of 0.1 s, where the arm still moves
+    assert cell.ex._splice.lead_s <= max(0.04, 1.5 * round_trip_s + 2 * 0.008) + 1e-9
