@@ -94,9 +94,11 @@ class MonitorConfig:
         Joint speeds below this count as at rest (plans start from a resting arm).
     splice_lead_s : float or None
         Least time ahead on the predicted stop at which an avoiding plan leaves the running
-        path, s (None: always plan at rest). The lead used is 1.5 × the slowest of the last
-        few plan round trips plus two control periods (the time the plan, its re-check and the
-        command take), at least this and at most ``splice_lead_max_s``.
+        path, s (None: always plan at rest). The lead used is 1.5 × the median of the last
+        five plan round trips plus two control periods (the time the plan, its re-check and the
+        command take), at least this and at most ``splice_lead_max_s``. The median, not the
+        slowest: one slow plan would otherwise delay the next reactions, and a plan later than
+        the lead only falls back to planning at rest.
     splice_lead_max_s : float
         Longest lead: beyond it the arm is nearly at rest and planning at rest costs little.
     splice_min_rate : float
@@ -104,7 +106,9 @@ class MonitorConfig:
         path's speed; when that leaves less than ``splice_lead_s``, the plan starts from rest.
     first_plan_round_trip_s : float
         Plan round trip assumed for the splice lead until one has been measured, s (a
-        simulated cell on a loaded 2-core machine plans in 20-60 ms).
+        simulated cell on a 2-core machine answers in 15-55 ms). Rather short than long: a
+        late hand-over leaves the detour less room, so its first step can jump in velocity
+        (which the bridge refuses); a plan later than the lead falls back to planning at rest.
     replan_dt_s : float
         Time step of the avoiding plans asked for, s; the rest of the path goes to the planner
         sampled no finer either. Twice the planner's default (0.01 s), a fifth of the
@@ -125,7 +129,7 @@ class MonitorConfig:
     splice_lead_s: float | None = 0.04
     splice_lead_max_s: float = 0.15
     splice_min_rate: float = 0.05
-    first_plan_round_trip_s: float = 0.06
+    first_plan_round_trip_s: float = 0.04
     replan_dt_s: float = 0.02
 
     def __post_init__(self):
@@ -578,7 +582,8 @@ class Executive:
         # the arm there sooner). The state's stamp is the bridge's clock (the simulator's runs
         # behind the wall clock when it lags), so it is not compared with now.
         s_now, rate_now = js.trajectory_time_s, js.trajectory_rate
-        round_trip_s = max(self._plan_round_trips_s, default=cfg.first_plan_round_trip_s)
+        seen = self._plan_round_trips_s
+        round_trip_s = float(np.median(seen)) if seen else cfg.first_plan_round_trip_s
         wanted_s = min(max(1.5 * round_trip_s + 2 * self.follower.control_period_s, cfg.splice_lead_s),
                        cfg.splice_lead_max_s)
         # As far along the predicted stop as wanted, but no later than where the arm still

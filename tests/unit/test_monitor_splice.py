@@ -123,9 +123,9 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     # The continuation starts on the running path, ahead of the arm, with the path's velocity.
     times, positions = np.asarray(cell.demo.times), np.asarray(cell.demo.positions)
     splice_at_s, lead_s = cell.ex._splice.at_s, cell.ex._splice.lead_s
-    # Before any plan: a loaded machine's guess of 1.5 x 60 ms + 2 periods, cut where the
+    # Before any plan: the guess of 1.5 x 40 ms + 2 periods (in whole periods), cut where the
     # decelerating arm would fall below 5 % of the path's speed.
-    assert 0.04 <= lead_s <= 1.5 * 0.06 + 2 * 0.008 + 1e-9
+    assert 0.04 <= lead_s <= 1.5 * MonitorConfig().first_plan_round_trip_s + 3 * 0.008 + 1e-9
     assert splice_at_s > at_trigger.trajectory_time_s
     k = int(np.searchsorted(times, splice_at_s, side="right") - 1)
     np.testing.assert_allclose(request.start, positions[k] + (splice_at_s - times[k]) * (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
@@ -258,4 +258,4 @@ def test_the_splice_lead_follows_the_measured_plan_round_trips_not_the_first_gue
             break
     assert len(cell.plan_requests) == 2 and cell.ex._splice is not None, (cell.ex.state, cell.ex.stats.events, [c.action for c in cell.sent])
     assert guessed_lead_s >= 1.5 * 0.08  # the guess of 0.1 s, where the arm still moves
-    assert cell.ex._splice.lead_s <= max(0.04, 1.5 * round_trip_s + 2 * 0.008) + 1e-9
+    assert cell.ex._splice.lead_s <= max(0.04, 1.5 * round_trip_s + 2 * 0.008) + 0.008 + 1e-9  # whole periods
