@@ -34,6 +34,7 @@ import collections
 import dataclasses
 import itertools
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -110,10 +111,15 @@ class MonitorConfig:
         late hand-over leaves the detour less room, so its first step can jump in velocity
         (which the bridge refuses); a plan later than the lead falls back to planning at rest.
     replan_dt_s : float
-        Time step of the avoiding plans asked for, s; the rest of the path goes to the planner
-        sampled no finer either. Twice the planner's default (0.01 s), a fifth of the
-        original's Cartesian DMP step (0.1 s): half the points make the plan come about twice as
-        soon, and the bridge interpolates between them.
+        Time step of the avoiding plans asked for from rest, s; the rest of the path goes to the
+        planner sampled no finer, for continuations too. Twice the planner's default (0.01 s),
+        a fifth of the original's Cartesian DMP step (0.1 s): half the points make the plan
+        come about twice as soon, and the bridge interpolates between them.
+    splice_dt_s : float
+        Time step of the continuations of a moving arm, s. Finer: the first step must carry
+        the arm's velocity on (the bridge allows 0.1 rad/s of difference), and a detour that
+        bends away right after the hand-over changes the first step's velocity by about dt²
+        (at 0.02 s the bridge refused about a third of them in the simulated cell).
     """
 
     trigger_distance_m: float = 0.25
@@ -131,10 +137,11 @@ class MonitorConfig:
     splice_min_rate: float = 0.05
     first_plan_round_trip_s: float = 0.04
     replan_dt_s: float = 0.02
+    splice_dt_s: float = 0.01
 
     def __post_init__(self):
         for name in ("trigger_distance_m", "perception_max_age_ms", "state_max_age_ms", "replan_retry_s", "replan_dt_s",
-                     "first_plan_round_trip_s"):
+                     "splice_dt_s", "first_plan_round_trip_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"monitor.{name}: expected > 0, got {getattr(self, name)}")
         for name in ("debounce_frames", "clear_frames_to_resume", "progress_window"):
@@ -427,7 +434,7 @@ class Executive:
                 self.state = "stopping"
                 self._log_event(inputs.now_ns, f"tool collision ahead ({collision.link}, obstacle {collision.obstacle_id}, {collision.distance_along_path_m:.3f} m): replan")
                 stop = self._stop(f"collision ahead: {collision.link}")
-                query = self._splice_query(run, js, obstacles, collision)
+                query = self._splice_query(run, js, inputs.state_age_ns(), obstacles, collision)
                 if query is None:
                     return [stop]
                 self.state = "replanning"
@@ -567,7 +574,7 @@ class Executive:
             goal=poses[-1], obstacles=list(obstacles.obstacles), dt=self.config.replan_dt_s,
         )
 
-    def _splice_query(self, run: Run, js: schemas.JointState, obstacles: schemas.ObstacleSet,
+    def _splice_query(self, run: Run, js: schemas.JointState, state_age_ns: int, obstacles: schemas.ObstacleSet,
                       collision: checks.PathCollision) -> PlanQuery | None:
         """A plan request for the continuation of the moving arm (the splice it is for is kept
         in ``_splice``), or None when the arm must come to rest first (module docstring)."""
@@ -577,26 +584,36 @@ class Executive:
             return None
         times = np.asarray(run.trajectory.times, dtype=float)
         positions = np.asarray(run.trajectory.positions, dtype=float)
-        # Predicted as if the stop took effect right after this state: the earliest it can, so
-        # the arm never comes to rest short of the hand-over point (a later stop only brings
-        # the arm there sooner). The state's stamp is the bridge's clock (the simulator's runs
-        # behind the wall clock when it lags), so it is not compared with now.
+        # Two predictions of the stop, from this state alone (its stamp is the bridge's clock,
+        # which a simulator's runs behind the wall clock, so it is not compared with now):
+        # - the earliest: the stop acts at the tick after this state. Braking from there the
+        #   arm must still move (at splice_min_rate or more) when it reaches the hand-over point.
+        # - the latest: the arm runs on for the state's age and one more tick (the command's
+        #   way to the bridge), then brakes: it reaches the hand-over point soonest, so the
+        #   lead (the time the plan has) is counted along this one.
         s_now, rate_now = js.trajectory_time_s, js.trajectory_rate
+        period_s = self.follower.control_period_s
+        s_limit, rate = s_now, rate_now
+        while True:
+            s_next, rate = coast(times, positions, s_limit, rate, 0.0, self.follower, period_s)
+            if rate < cfg.splice_min_rate or s_next >= times[-1]:
+                break
+            s_limit = s_next
+        run_on_s = (math.ceil(state_age_ns * 1e-9 / period_s) + 1) * period_s
+        at_s, rate_at = coast(times, positions, s_now, rate_now, rate_now, self.follower, run_on_s)
+        lead_s = run_on_s
         seen = self._plan_round_trips_s
         round_trip_s = float(np.median(seen)) if seen else cfg.first_plan_round_trip_s
-        wanted_s = min(max(1.5 * round_trip_s + 2 * self.follower.control_period_s, cfg.splice_lead_s),
-                       cfg.splice_lead_max_s)
-        # As far along the predicted stop as wanted, but no later than where the arm still
-        # moves at splice_min_rate: a plan that comes sooner than feared is still in time.
-        at_s, rate_at, lead_s = s_now, rate_now, 0.0
-        period_s = self.follower.control_period_s
+        wanted_s = min(max(1.5 * round_trip_s + 2 * period_s, cfg.splice_lead_s), cfg.splice_lead_max_s)
+        # As far along as wanted, but no later than s_limit: a plan that comes sooner than
+        # feared is still in time.
         while lead_s < wanted_s - 1e-9:
             s_next, rate_next = coast(times, positions, at_s, rate_at, 0.0, self.follower, period_s)
-            if rate_next < cfg.splice_min_rate:
+            if s_next > s_limit:
                 break
             at_s, rate_at, lead_s = s_next, rate_next, lead_s + period_s
         k = int(np.searchsorted(times, at_s, side="right"))  # first point after the hand-over
-        if lead_s < cfg.splice_lead_s or k >= len(times) - 2 or at_s >= times[collision.index]:
+        if lead_s < cfg.splice_lead_s or at_s > s_limit or k >= len(times) - 2 or at_s >= times[collision.index]:
             return None
         q_at, velocity_at = path_point(times, positions, at_s)
         pose_at = kinematics.tcp_poses(self.model, q_at)
@@ -608,7 +625,7 @@ class Executive:
                               lead_s=lead_s)
         return PlanQuery(schemas.PlanRequest(
             kind="avoid", demo=demo, start=q_at, start_pose=pose_at, start_velocity=velocity_at,
-            goal=demo.poses[-1], obstacles=list(obstacles.obstacles), dt=cfg.replan_dt_s,
+            goal=demo.poses[-1], obstacles=list(obstacles.obstacles), dt=cfg.splice_dt_s,
         ))
 
     def _can_still_splice(self, splice: Splice, js: schemas.JointState | None) -> bool:

@@ -15,6 +15,7 @@ import schemas
 from services.bridge.base import SimulatedClock
 from services.bridge.controller import BridgeConfig, BridgeController
 from services.bridge.fakes import FakeUrRobot
+from services.bridge.follower import coast
 from services.bridge.ur_rtde_bridge import UrRtdeArm, UrRtdeConfig
 from services.common import collision, kinematics
 from services.common.link_geometry import RobotCollisionModel
@@ -73,14 +74,17 @@ class BridgeCell:
             elif isinstance(action, PlanQuery):
                 self.plan_requests.append(action.request)
 
-    def frame(self) -> None:
-        """A few control ticks, then one obstacle frame into the executive."""
+    def frame(self, state_age_ns: int | None = None) -> None:
+        """A few control ticks, then one obstacle frame into the executive (``state_age_ns``:
+        the newest state arrived that long ago, not at its stamp)."""
         for _ in range(FRAME_TICKS):
             self.tick()
         self.frame_seq += 1
         now = self.clock.now_ns()
         obstacle_set = schemas.ObstacleSet(seq=self.frame_seq, source_stamp_ns=now - 20_000_000, obstacles=self.obstacles)
-        actions, self.status = self.ex.step(Inputs(now, self.states[-1], obstacle_set, True, set(ALIVE)))
+        received_ns = None if state_age_ns is None else now - state_age_ns
+        actions, self.status = self.ex.step(Inputs(now, self.states[-1], obstacle_set, True, set(ALIVE),
+                                                   state_received_ns=received_ns))
         self.carry_out(actions)
 
     def answer(self, request: schemas.PlanRequest, kink_rad_s: float = 0.0) -> None:
@@ -99,9 +103,9 @@ class BridgeCell:
         self.carry_out(self.ex.on_plan(response, schemas.ObstacleSet(obstacles=self.obstacles), self.states[-1],
                                        self.clock.now_ns()))
 
-    def run_until_triggered(self, max_frames=400) -> int:
+    def run_until_triggered(self, max_frames=400, state_age_ns: int | None = None) -> int:
         for _ in range(max_frames):
-            self.frame()
+            self.frame(state_age_ns)
             if any(c.action == "stop" for c in self.sent):
                 return len(self.states) - 1
         raise AssertionError(f"no stop; events {self.ex.stats.events}")
@@ -131,9 +135,9 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     np.testing.assert_allclose(request.start, positions[k] + (splice_at_s - times[k]) * (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
     np.testing.assert_allclose(request.start_velocity, (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
     np.testing.assert_allclose(request.demo.poses[-1], cell.tcp[-1], atol=1e-12)
-    # The rest of the 8 ms recording goes to the planner at the plan's step, 0.02 s.
+    # The rest of the 8 ms recording goes to the planner at 0.02 s, the plan at 0.01 s.
     step_s = MonitorConfig().replan_dt_s
-    assert request.dt == step_s and np.all(np.diff(request.demo.times) > 0.0)
+    assert request.dt == MonitorConfig().splice_dt_s and np.all(np.diff(request.demo.times) > 0.0)
     assert abs(len(request.demo.times) - request.demo.times[-1] / step_s) <= 2
     np.testing.assert_allclose(request.demo.times[-1], times[-1] - splice_at_s, atol=1e-12)
 
@@ -257,5 +261,27 @@ def test_the_splice_lead_follows_the_measured_plan_round_trips_not_the_first_gue
         if any(c.action == "stop" for c in cell.sent[sent:]):
             break
     assert len(cell.plan_requests) == 2 and cell.ex._splice is not None, (cell.ex.state, cell.ex.stats.events, [c.action for c in cell.sent])
-    assert guessed_lead_s >= 1.5 * 0.08  # the guess of 0.1 s, where the arm still moves
     assert cell.ex._splice.lead_s <= max(0.04, 1.5 * round_trip_s + 2 * 0.008) + 0.008 + 1e-9  # whole periods
+    assert cell.ex._splice.lead_s < guessed_lead_s  # the guess of 0.1 s asked for more
+
+
+def test_an_older_state_leaves_the_plan_less_time_and_the_hand_over_is_reached_by_the_earliest_stop(world):
+    splices = {}
+    for age_ms in (0, 16):
+        cell = BridgeCell(world)
+        place_box_ahead(cell)
+        trigger = cell.run_until_triggered(state_age_ns=age_ms * 1_000_000)
+        assert cell.ex._splice is not None, cell.ex.stats.events
+        splices[age_ms] = cell.ex._splice
+        state = cell.states[trigger - 1]  # the newest state the executive had (the same in both)
+    # The arm runs on at its rate for the state's age before the stop can act: it reaches the
+    # hand-over point sooner, and the plan is given that much less time.
+    assert splices[16].lead_s < splices[0].lead_s
+    assert splices[16].at_s >= splices[0].at_s
+    # However soon the stop acts, the arm still moves where it is handed over: braking from
+    # the state at once, it passes the hand-over point at 5 % of the path's speed or more.
+    times, positions = np.asarray(cell.demo.times), np.asarray(cell.demo.positions)
+    s, rate = state.trajectory_time_s, state.trajectory_rate
+    while s < splices[16].at_s:
+        s, rate = coast(times, positions, s, rate, 0.0, cell.ex.follower, 0.008)
+        assert rate >= 0.05
