@@ -57,8 +57,10 @@ class MonitorNode:
         self.wake = threading.Event()
         self.inbox: Inbox = Inbox("monitor loop", self.wake)
         p = bus.prefix
-        self.states = bus.subscribe_latest(keys.robot_state(p), schemas.JointState, on_message=self._on_state)
-        self._state_arrival: tuple[schemas.JointState, int] | None = None  # the newest state, when it came
+        self._states = bus.subscribe_latest(keys.robot_state(p), schemas.JointState, on_message=self._on_state)
+        # The newest state and when it came (wall clock), set in one assignment by the
+        # subscriber so the loop always reads a matching pair.
+        self._state_arrival: tuple[schemas.JointState | None, int | None] = (None, None)
         self.obstacles = bus.subscribe_latest(keys.scene_obstacles(p), schemas.ObstacleSet, on_message=self._poke)
         self.alive = bus.watch_alive()
         self.status = bus.publisher(keys.monitor_status(p))
@@ -76,7 +78,7 @@ class MonitorNode:
         self.wake.set()
 
     def _on_state(self, state: schemas.JointState) -> None:
-        self._state_arrival = (state, time.time_ns())  # one assignment: the loop reads a matching pair
+        self._state_arrival = (state, time.time_ns())
         self.wake.set()
 
     def run(self, stop: threading.Event) -> None:
@@ -93,7 +95,7 @@ class MonitorNode:
 
     def iterate(self) -> None:
         ex = self.executive
-        js = self.states.latest()
+        js, _ = self._state_arrival
         for pending in self.inbox.take():
             request = pending.request
             if isinstance(request, schemas.ExecuteRequest):
@@ -104,9 +106,9 @@ class MonitorNode:
             self._carry_out(actions)
         while not self._plan_answers.empty():
             response = self._plan_answers.get_nowait()
-            self._carry_out(ex.on_plan(response, self.obstacles.latest(), self.states.latest(), time.time_ns()))
+            self._carry_out(ex.on_plan(response, self.obstacles.latest(), self._state_arrival[0], time.time_ns()))
         # Read the inputs after the blocking work above, so their ages are measured fairly.
-        js, state_received_ns = self._state_arrival or (None, None)
+        js, state_received_ns = self._state_arrival
         obstacles = self.obstacles.latest()
         new = obstacles is not None and obstacles.seq != self._last_obstacle_seq
         if new:

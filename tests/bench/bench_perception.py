@@ -22,8 +22,6 @@ share of the robot's visible points that survive the self-filter (< 1 % wanted).
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import open3d as o3d
 

@@ -221,7 +221,6 @@ def test_params_are_overridable_by_name(robot, demo):
 def test_a_plan_from_a_moving_arm_leaves_with_its_velocity_and_clears_the_cube(robot, demo, size_m):
     """What the monitor asks for when it splices: start on the path at speed, the collision
     about 0.25 m of tool travel ahead."""
-    model = robot[0]
     q, t, tcp = demo.joints, demo.times_s, demo.poses
     travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tcp[:, :3], axis=0), axis=1))])
     centre = int(len(t) * 0.45)
