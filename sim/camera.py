@@ -6,7 +6,8 @@ the 125 Hz control loop sharing the interpreter. :class:`DepthRenderer` therefor
 worker with its own pybullet client and its own copy of the cell; each frame it is sent a
 :class:`~sim.world.WorldSnapshot` (the joints and obstacle poses, a few hundred bytes) and sends
 back the depth image. The worker draws the robot with its collision meshes, which the depth
-image needs and which render about a third faster than the visual meshes.
+image needs and which render about a third faster than the visual meshes, decimated to a
+third of their triangles (a third faster again, :data:`RENDER_TRIANGLE_SHARE`).
 
 Depth: the OpenGL depth buffer d ∈ [0, 1] of a perspective projection with clip planes n, f
 gives the distance along the optical axis z = f n / (f − (f − n) d). The clip planes are set
@@ -21,6 +22,7 @@ x = (u − cx) z / fx, y = (v − cy) z / fy recovers the point.
 
 from __future__ import annotations
 
+import copy
 import math
 import multiprocessing
 import multiprocessing.connection
@@ -244,18 +246,28 @@ def depth_to_units(
     return units
 
 
-def depth_render_urdf(urdf_path: str, out_dir: str) -> str:
-    """A copy of a URDF whose visual geometry is its collision geometry.
+#: Share of each collision mesh's triangles the depth render keeps. The UR3's collision meshes
+#: have 39 k triangles; a 424×240 frame of them took 14.2 ms, of quadric-decimated copies with
+#: 50 / 35 / 25 % of them 10.6 / 9.4 / 8.7 ms, their depth more than 5 mm off at 1 / 3 / 5 % of
+#: the arm's pixels (its silhouette a pixel off).
+RENDER_TRIANGLE_SHARE = 0.35
+
+
+def depth_render_urdf(urdf_path: str, out_dir: str, triangle_share: float = RENDER_TRIANGLE_SHARE) -> str:
+    """A copy of a URDF whose visual geometry is its collision geometry, meshes decimated.
 
     The depth image only needs the shapes, and the collision meshes have far fewer triangles
-    than the visual ones. Mesh paths must already be absolute (see
-    ``services.common.robot_model.pybullet_urdf_path``).
+    than the visual ones; the render draws ``triangle_share`` of them (quadric decimation, so
+    the shape is kept where the triangles are dense). Mesh paths must already be absolute
+    (see ``services.common.robot_model.pybullet_urdf_path``).
 
     Returns
     -------
     str
-        Path of the new URDF inside ``out_dir``.
+        Path of the new URDF inside ``out_dir``, beside the decimated meshes.
     """
+    if not 0.0 < triangle_share <= 1.0:
+        raise ValueError(f"triangle_share: expected a share in (0, 1], got {triangle_share}")
     root = ET.parse(urdf_path).getroot()
     for link in root.findall("link"):
         for visual in link.findall("visual"):
@@ -263,17 +275,37 @@ def depth_render_urdf(urdf_path: str, out_dir: str) -> str:
         for collision in link.findall("collision"):
             visual = ET.SubElement(link, "visual")
             for child in collision:
-                visual.append(child)
+                visual.append(copy.deepcopy(child))
+            for mesh in visual.iter("mesh"):
+                mesh.set("filename", decimated_mesh(mesh.get("filename"), out_dir, triangle_share))
     out_path = Path(out_dir) / f"depth_{Path(urdf_path).name}"
     out_path.write_text(ET.tostring(root, encoding="unicode"))
+    return str(out_path)
+
+
+def decimated_mesh(mesh_path: str, out_dir: str, triangle_share: float) -> str:
+    """Path of an STL copy of ``mesh_path`` in ``out_dir`` with ``triangle_share`` of its
+    triangles (at least 64); the mesh itself when that leaves it as it is."""
+    import open3d  # here, not at the top: only the render process decimates
+
+    mesh = open3d.io.read_triangle_mesh(mesh_path)
+    target = max(64, int(round(len(mesh.triangles) * triangle_share)))
+    if target >= len(mesh.triangles):
+        return mesh_path
+    simplified = mesh.simplify_quadric_decimation(target)
+    simplified.compute_triangle_normals()  # STL stores one normal per triangle
+    out_path = Path(out_dir) / f"{Path(mesh_path).stem}_{target}.stl"
+    if not open3d.io.write_triangle_mesh(str(out_path), simplified):
+        raise RuntimeError(f"depth render: cannot write the decimated mesh {out_path}")
     return str(out_path)
 
 
 class _SceneRenderer:
     """Renders depth images of a mirrored world; runs inside the render process."""
 
-    def __init__(self, world_config: WorldConfig, spec: CameraSpec, urdf_dir: str):
-        render_urdf = depth_render_urdf(world_config.urdf_path, urdf_dir)
+    def __init__(self, world_config: WorldConfig, spec: CameraSpec, urdf_dir: str,
+                 triangle_share: float = RENDER_TRIANGLE_SHARE):
+        render_urdf = depth_render_urdf(world_config.urdf_path, urdf_dir, triangle_share)
         self.world = SimWorld(replace(world_config, urdf_path=render_urdf, gui=False))
         self.spec = spec
         # pybullet takes column-major (OpenGL) flattened matrices.

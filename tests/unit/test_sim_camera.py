@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
+import open3d
 import pytest
 
 from services.common.robot_model import load_robot, pybullet_urdf_path
@@ -13,6 +15,7 @@ from services.common.transforms import invert_transform, transform_points
 from sim.camera import (
     CameraSpec,
     DepthRenderer,
+    RENDER_TRIANGLE_SHARE,
     NoiseSpec,
     _SceneRenderer,
     depth_buffer_to_m,
@@ -96,12 +99,53 @@ def test_noise_is_seeded_depth_proportional_and_drops_pixels():
         depth_to_units(depth_m, spec)
 
 
-def test_render_urdf_draws_the_collision_geometry(world_config, tmp_path):
+def test_render_urdf_draws_the_collision_geometry_with_a_share_of_its_triangles(world_config, tmp_path):
     path = depth_render_urdf(world_config.urdf_path, str(tmp_path))
+    decimated = 0
     for link in ET.parse(path).getroot().findall("link"):
-        visual = [ET.tostring(g) for g in link.findall("visual/geometry")]
-        collision = [ET.tostring(g) for g in link.findall("collision/geometry")]
-        assert visual == collision
+        visual = link.findall("visual/geometry")
+        collision = link.findall("collision/geometry")
+        assert len(visual) == len(collision)
+        for drawn, shape in zip(visual, collision):
+            mesh, original = drawn.find("mesh"), shape.find("mesh")
+            if original is None:  # boxes are drawn as they are
+                assert ET.tostring(drawn) == ET.tostring(shape)
+                continue
+            assert Path(mesh.get("filename")).parent == tmp_path
+            full = open3d.io.read_triangle_mesh(original.get("filename"))
+            fewer = open3d.io.read_triangle_mesh(mesh.get("filename"))
+            assert len(fewer.triangles) == round(RENDER_TRIANGLE_SHARE * len(full.triangles))
+            if link.get("name") != "base_link":  # (the base loses a 3 cm feature on the table)
+                # Both ways within the perception's 1 cm voxel at the 99th percentile.
+                assert surface_gap_m(full, fewer) < 0.01 and surface_gap_m(fewer, full) < 0.01
+            decimated += 1
+    assert decimated == 7  # base to wrist 3
+
+
+def surface_gap_m(sampled, surface) -> float:
+    """99th percentile of the distance from points sampled on one mesh to the other's surface."""
+    scene = open3d.t.geometry.RaycastingScene()
+    scene.add_triangles(open3d.t.geometry.TriangleMesh.from_legacy(surface))
+    points = np.asarray(sampled.sample_points_uniformly(4000).points, dtype=np.float32)
+    return float(np.percentile(scene.compute_distance(open3d.core.Tensor(points)).numpy(), 99))
+
+
+def test_the_decimated_arm_renders_at_the_same_depth_but_at_its_silhouette(world_config, tmp_path):
+    spec = CameraSpec(mode="424x240")
+    q_over_table = np.array([0.0, -1.2, 1.2, -1.5, -1.5, 0.0])
+    images = {}
+    for share in (1.0, RENDER_TRIANGLE_SHARE):
+        (tmp_path / str(share)).mkdir()
+        renderer = _SceneRenderer(world_config, spec, str(tmp_path / str(share)), triangle_share=share)
+        try:
+            images[share] = [renderer.render(WorldSnapshot(0, q, ())).astype(float) for q in (q_over_table, Q_AWAY)]
+        finally:
+            renderer.close()
+    (full, full_away), (fewer, _) = images[1.0], images[RENDER_TRIANGLE_SHARE]
+    arm = full != full_away  # pixels the arm over the table changes
+    assert arm.sum() > 1000
+    off_mm = np.abs(fewer - full)[arm] * spec.depth_scale_m * 1e3
+    assert np.mean(off_mm > 5.0) < 0.05  # the silhouette a pixel off (3 % measured)
 
 
 @pytest.fixture(scope="module")
