@@ -98,6 +98,7 @@ class Report:
     halt_after_event_ms: float | None
     duration_s: float
     avoid_spliced: bool | None = None  # the avoiding motion took over a moving arm (None: none)
+    event_wall_ns: int = 0  # wall clock of the scenario's event (the box dropped, ...); 0: none
     notes: list[str] = field(default_factory=list)
     png: str = ""
 
@@ -351,7 +352,7 @@ class ScenarioRunner:
             scenario=scenario.name, mode=scenario.mode, finished=finished, goal_error_m=goal_error,
             min_clearance_m=min_clearance, contacts=len(contacts), contact_links=[c.robot_link for c in contacts],
             replans=replans, states=states_seen, stop_latency_ms=stop_latency, avoid_latency_ms=avoid_latency,
-            halt_after_event_ms=halt_after, avoid_spliced=avoid_spliced,
+            halt_after_event_ms=halt_after, avoid_spliced=avoid_spliced, event_wall_ns=ctx.event_ns,
             duration_s=duration_s, notes=notes + ctx.notes,
         )
 

@@ -49,6 +49,8 @@ from services.common.link_geometry import RobotCollisionModel, fcl_transform
 from services.common.robot_model import load_robot
 from services.monitor import checks
 
+from .common import HostStallMeter
+
 N_WAYPOINTS = 500
 N_OBSTACLES = 10
 DEMO = "pick_and_place_1.npz"
@@ -210,32 +212,48 @@ def _median_ms(function, repeats: int) -> tuple[float, object]:
     return float(np.median(times)), result
 
 
+#: The window after a drop in which a host stall disturbs the reaction (the slowest reactions,
+#: a plan from rest, take about 400 ms).
+REACTION_WINDOW_S = 0.5
+
+
 def reaction_latency(runs: int) -> dict:
     """In the simulator: from the stamp of the first depth frame showing a box dropped onto
     the path, to the stop reaching the bridge (its JointState turns ``paused``) and to the
     avoiding trajectory starting (its JointState executes ``~avoid``). A whole cell of real
-    processes, ``runs`` drops, medians."""
+    processes, ``runs`` drops, medians: of all drops, and of those during whose reaction no
+    process of this machine was held up (:class:`HostStallMeter` in this process: a shared VM
+    sometimes stops everything for 100-400 ms, and a drop caught by that measures the host)."""
     import tempfile
     from pathlib import Path
 
     from services.monitor.scenarios import SCENARIOS
     from tests.cell import Cell
 
-    with tempfile.TemporaryDirectory() as logs:
+    with tempfile.TemporaryDirectory() as logs, HostStallMeter() as meter:
         cell = Cell(Path(logs))
         try:
             cell.runner.wait_for_cell(timeout_s=90.0)
             reports = [cell.runner.run(SCENARIOS["box_dropped"]) for _ in range(runs)]
         finally:
             cell.close()
-    stops = [r.stop_latency_ms for r in reports if r.stop_latency_ms is not None]
-    avoids = [r.avoid_latency_ms for r in reports if r.avoid_latency_ms is not None]
+    stalls = [meter.stalls_ms(r.event_wall_ns, r.event_wall_ns + int(REACTION_WINDOW_S * 1e9)) for r in reports]
+    undisturbed = [r for r, s in zip(reports, stalls) if not s]
+
+    def median_ms(values):
+        values = [v for v in values if v is not None]
+        return float(np.median(values)) if values else None
+
     return {
         "runs": runs,
-        "stop_median_ms": float(np.median(stops)) if stops else None,
-        "avoid_start_median_ms": float(np.median(avoids)) if avoids else None,
-        "stop_ms": stops,
-        "avoid_start_ms": avoids,
+        "stop_median_ms": median_ms([r.stop_latency_ms for r in reports]),
+        "avoid_start_median_ms": median_ms([r.avoid_latency_ms for r in reports]),
+        "undisturbed_runs": len(undisturbed),
+        "stop_median_undisturbed_ms": median_ms([r.stop_latency_ms for r in undisturbed]),
+        "avoid_start_median_undisturbed_ms": median_ms([r.avoid_latency_ms for r in undisturbed]),
+        "stop_ms": [r.stop_latency_ms for r in reports],
+        "avoid_start_ms": [r.avoid_latency_ms for r in reports],
+        "host_stalls_ms": [[round(ms) for ms in s] for s in stalls],  # per drop, within its reaction
         "spliced": [r.avoid_spliced for r in reports],  # the avoiding motion took over a moving arm
         "contacts": int(sum(r.contacts for r in reports)),
         "finished": int(sum(r.finished for r in reports)),
@@ -314,7 +332,7 @@ def run(quick: bool = False) -> dict:
             "colliding_waypoints": int(every.colliding.sum()),
             "max_clearance_error_m": float(np.max(np.abs(ours_link_min - brute_link_min))),
         },
-        "reaction_latency": None if quick else reaction_latency(runs=5),
+        "reaction_latency": None if quick else reaction_latency(runs=10),
         "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                     "python": platform.python_version()},
     }

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import threading
 import time
 from typing import Callable
 
@@ -18,6 +19,43 @@ def machine() -> dict:
     except (OSError, StopIteration):
         pass
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "system": platform.system()}
+
+
+class HostStallMeter:
+    """Times when this process could not run: a thread sleeps ``period_s`` again and again and
+    records each wake-up later than ``threshold_s`` (on a shared VM the host sometimes stops
+    every process for a few hundred ms; a latency measured across such a stop measures it).
+
+    Use as a context manager; :meth:`stalls_ms` gives the stalls that ended in a window.
+    """
+
+    def __init__(self, period_s: float = 0.005, threshold_s: float = 0.05):
+        self.period_s = period_s
+        self.threshold_s = threshold_s
+        self._stalls: list[tuple[int, float]] = []  # (wall ns at the late wake-up, ms late)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="host stall meter", daemon=True)
+
+    def __enter__(self) -> "HostStallMeter":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+    def _watch(self) -> None:
+        while True:
+            t0 = time.monotonic()
+            if self._stop.wait(self.period_s):
+                return
+            late_s = time.monotonic() - t0 - self.period_s
+            if late_s > self.threshold_s:
+                self._stalls.append((time.time_ns(), late_s * 1e3))
+
+    def stalls_ms(self, start_ns: int, end_ns: int) -> list[float]:
+        """The stalls (ms) that overlap the wall-clock window [start_ns, end_ns]."""
+        return [ms for at_ns, ms in self._stalls if start_ns <= at_ns and at_ns - ms * 1e6 <= end_ns]
 
 
 def time_calls_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> np.ndarray:

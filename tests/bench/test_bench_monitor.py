@@ -1,6 +1,10 @@
 """The monitor benchmark runs and its quality figures hold (timing is not asserted)."""
 
+import sys
+import time
+
 from tests.bench import bench_monitor
+from tests.bench.common import HostStallMeter
 
 
 def test_bench_monitor_quick():
@@ -16,3 +20,21 @@ def test_bench_monitor_quick():
     assert result["median_ms"] > 0.0 and result["speedup_vs_best_peer"] > 0.0
     assert set(result["peers"]) == {"naive_fcl_mesh", "naive_fcl_mesh_first_hit", "brute_fcl_hull"}
     assert {"platform", "cpu_count"} <= set(result["machine"])
+
+
+def test_the_host_stall_meter_records_a_hold_up_of_this_process_in_its_window():
+    with HostStallMeter(threshold_s=0.1) as meter:
+        time.sleep(0.05)
+        before_ns = time.time_ns()
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(5.0)
+        try:
+            end = time.perf_counter() + 0.3
+            while time.perf_counter() < end:  # holds the GIL: the meter's thread cannot run
+                pass
+        finally:
+            sys.setswitchinterval(interval)
+        time.sleep(0.05)
+        after_ns = time.time_ns()
+    assert any(250.0 <= ms <= 2000.0 for ms in meter.stalls_ms(before_ns, after_ns))
+    assert meter.stalls_ms(after_ns + 10**9, after_ns + 2 * 10**9) == []  # outside the window
