@@ -17,7 +17,7 @@ A deploy file has three top-level fields (keys starting ``x-`` are free, for YAM
         env: {OMP_NUM_THREADS: 1}
         depends_on: [sim]                # or {sim: {timeout_s: 30}}
         restart: on-failure              # no | on-failure | always, or {policy, max_restarts,
-                                         #  backoff_s, backoff_max_s}
+                                         #  backoff_s, backoff_max_s, healthy_after_s}
         profiles: []
         required: true
         config: ../config/planner.yaml   # passed as --config, relative to the deploy file
@@ -58,7 +58,7 @@ _SERVICE_FIELDS = (
     "module", "command", "args", "env", "depends_on", "restart", "profiles", "required",
     "config", "alive_name", "stop_grace_s", "common_options",
 )
-_RESTART_FIELDS = ("policy", "max_restarts", "backoff_s", "backoff_max_s")
+_RESTART_FIELDS = ("policy", "max_restarts", "backoff_s", "backoff_max_s", "healthy_after_s")
 _INTERPOLATION = re.compile(r"\$(?:\$|\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\})")
 _NAME = re.compile(r"^[A-Za-z0-9_\-.]+$")
 _MODULE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -86,13 +86,16 @@ class RestartPolicy:
     """When and how often a service that exited is started again.
 
     The n-th restart (n = 0, 1, ...) waits ``min(backoff_s * 2**n, backoff_max_s)`` seconds;
-    after ``max_restarts`` restarts the service is left as it is.
+    after ``max_restarts`` restarts in a row the service is left as it is. A run that lasted
+    ``healthy_after_s`` or longer ends the row: the count starts over (a service that fails
+    once a day is restarted every day, one that fails at once is not restarted for ever).
     """
 
     policy: str = "on-failure"
     max_restarts: int = 5
     backoff_s: float = 0.5
     backoff_max_s: float = 10.0
+    healthy_after_s: float = 60.0
 
     def wants_restart(self, exit_code: int, restarts_done: int) -> bool:
         """Whether a service that exited with ``exit_code`` (negative: killed by that signal)
@@ -178,6 +181,7 @@ def _service_data(spec: ServiceSpec) -> dict[str, Any]:
         "restart": {
             "policy": spec.restart.policy, "max_restarts": spec.restart.max_restarts,
             "backoff_s": spec.restart.backoff_s, "backoff_max_s": spec.restart.backoff_max_s,
+            "healthy_after_s": spec.restart.healthy_after_s,
         },
         "profiles": list(spec.profiles),
         "required": spec.required,
@@ -503,6 +507,8 @@ def _validate_restart(check: _Checker, value: Any, path: list) -> RestartPolicy:
         max_restarts=int(check.number(options.get("max_restarts", defaults.max_restarts),
                                       path + ["max_restarts"], integer=True)),
         backoff_s=backoff_s, backoff_max_s=backoff_max_s,
+        healthy_after_s=check.number(options.get("healthy_after_s", defaults.healthy_after_s),
+                                     path + ["healthy_after_s"], exclusive=True),
     )
 
 

@@ -195,7 +195,8 @@ class ServiceRun:
     process: subprocess.Popen | None = None
     start_ticks: int | None = None
     starts: int = 0
-    restarts: int = 0
+    restarts: int = 0  # in a row (RestartPolicy.healthy_after_s)
+    started_s: float = 0.0  # monotonic time of the last start
     exit_code: int | None = None
     next_start_s: float = 0.0
     reason: str = ""
@@ -320,7 +321,7 @@ class Supervisor:
             self._step_waiting(run, now_s)
         elif run.state == BACKOFF and now_s >= run.next_start_s:
             run.restarts += 1
-            self._start(run)
+            self._start(run, now_s)
         elif run.state == RUNNING and run.process is not None and run.process.poll() is not None:
             self._on_exit(run, run.process.returncode, now_s)
 
@@ -338,10 +339,11 @@ class Supervisor:
                 self._set(run, FAILED, f"dependency {dependency}{where} showed no liveliness token "
                                        f"{self.config.prefix}/alive/{token} within {timeout_s} s")
             return
-        self._start(run)
+        self._start(run, now_s)
 
-    def _start(self, run: ServiceRun) -> None:
+    def _start(self, run: ServiceRun, now_s: float) -> None:
         run.starts += 1
+        run.started_s = now_s
         with open(run.log_path, "a", encoding="utf-8") as log:
             log.write(f"{utc_now()} === swerve: start #{run.starts}: {' '.join(run.argv)}\n")
         try:
@@ -368,6 +370,8 @@ class Supervisor:
         with open(run.log_path, "a", encoding="utf-8") as log:
             log.write(f"{utc_now()} === swerve: {how}\n")
         policy = run.spec.restart
+        if now_s - run.started_s >= policy.healthy_after_s:
+            run.restarts = 0  # a healthy run: the failures before it no longer count
         if policy.wants_restart(exit_code, run.restarts):
             delay_s = policy.delay_s(run.restarts)
             run.next_start_s = now_s + delay_s

@@ -171,6 +171,22 @@ def test_a_required_service_failing_for_good_makes_up_exit_nonzero(tmp_path, lau
     assert not pid_alive(state["services"]["steady"]["pid"])
 
 
+def test_failures_after_healthy_runs_are_restarted_without_end(tmp_path, launches):
+    count = tmp_path / "starts.txt"
+    path = write_deploy(tmp_path, prefix="test/up2b", services={
+        # fails 0.6 s after every start, each run longer than healthy_after_s: never a row
+        "flaky": dummy("flaky", "--exit-after-s", "0.6", "--exit-code", "1", "--count-file", str(count),
+                       restart={"policy": "on-failure", "max_restarts": 1, "backoff_s": 0.05,
+                                "healthy_after_s": 0.3}),
+    })
+    launch = Launch.foreground(path, tmp_path / "run", "test/up2b")
+    launches.append(launch)
+    wait_for(lambda: count.is_file() and len(count.read_text().splitlines()) >= 4, "a fourth start")
+    flaky = launch.service("flaky")
+    assert flaky["state"] in ("running", "backoff") and flaky["restarts"] == 1  # 1 in a row, 3 in all
+    assert launch.process.poll() is None
+
+
 def test_a_dependency_that_never_appears_fails_its_dependent(tmp_path, launches):
     path = write_deploy(tmp_path, prefix="test/up3", services={
         "planner": dummy("planner", profiles=["compute"]),  # runs "on another host": never here

@@ -94,6 +94,7 @@ def test_multi_host_yaml_splits_router_and_planner_over_two_hosts():
     ({"restart": {"policy": "always", "max_restarts": -1}}, "planner", "restart.max_restarts", "-1"),
     ({"restart": {"policy": "always", "backoff_s": 2, "backoff_max_s": 1}}, "planner",
      "restart.backoff_max_s", "backoff_s"),
+    ({"restart": {"policy": "always", "healthy_after_s": 0}}, "planner", "restart.healthy_after_s", "> 0"),
     ({"depends_on": ["simm"]}, "planner", "depends_on", "simm"),
     ({"depends_on": {"sim": {"timeout_s": 0}}}, "planner", "depends_on.sim.timeout_s", "0"),
     ({"modul": "x"}, "planner", "modul", "unknown field"),
