@@ -71,14 +71,45 @@ class Console:
             self._echo = None
 
 
-def _pump_output(pipe: IO[bytes], log_path: str, name: str, console: Console) -> None:
-    """Copy a child's output to its log file, one timestamped line at a time, and echo it."""
-    with pipe, open(log_path, "a", encoding="utf-8") as log:
-        for raw in iter(pipe.readline, b""):
-            text = raw.decode("utf-8", errors="replace").rstrip("\n")
-            log.write(f"{utc_now()} {text}\n")
-            log.flush()
-            console.service_line(name, text)
+#: A service's log is rotated when the next line would take it past this size: ``NAME.log``
+#: becomes ``NAME.log.1`` (``.1`` becomes ``.2``, ...), at most LOG_BACKUPS old files kept.
+LOG_MAX_BYTES = 10 * 2**20
+LOG_BACKUPS = 3
+
+
+def rotate_log(log_path: str, backups: int) -> None:
+    """Shift ``log_path`` to ``log_path.1`` and each ``.n`` to ``.n+1``, dropping what would
+    become ``.backups+1`` (with 0 backups the log is simply removed)."""
+    for n in range(backups, 0, -1):
+        older = f"{log_path}.{n - 1}" if n > 1 else log_path
+        if os.path.exists(older):
+            os.replace(older, f"{log_path}.{n}")
+    if os.path.exists(log_path):
+        os.remove(log_path)
+
+
+def _pump_output(pipe: IO[bytes], log_path: str, name: str, console: Console,
+                 max_bytes: int = LOG_MAX_BYTES, backups: int = LOG_BACKUPS) -> None:
+    """Copy a child's output to its log file, one timestamped line at a time, and echo it;
+    the file is rotated before it would grow past ``max_bytes`` (:func:`rotate_log`)."""
+    log = open(log_path, "a", encoding="utf-8")
+    size = os.path.getsize(log_path)
+    try:
+        with pipe:
+            for raw in iter(pipe.readline, b""):
+                text = raw.decode("utf-8", errors="replace").rstrip("\n")
+                line = f"{utc_now()} {text}\n"
+                length = len(line.encode("utf-8"))
+                if size > 0 and size + length > max_bytes:
+                    log.close()
+                    rotate_log(log_path, backups)
+                    log, size = open(log_path, "a", encoding="utf-8"), 0
+                log.write(line)
+                log.flush()
+                size += length
+                console.service_line(name, text)
+    finally:
+        log.close()
 
 
 def missing_programs(services: Mapping[str, ServiceSpec]) -> dict[str, str]:
