@@ -14,6 +14,7 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import IO
 
 from .config import (
     ROBOT_BRIDGE_NAMES, DeployConfig, DeployError, ServiceSpec, dump_yaml, load_deploy,
@@ -374,13 +375,27 @@ def logs_main(argv: Sequence[str] | None = None) -> int:
                 if chunk:
                     sys.stdout.write(chunk)
                     sys.stdout.flush()
+                elif rotated(log, path):
+                    log.close()  # the rest was read above: go on with the new file
+                    log = open(path, encoding="utf-8", errors="replace")
                 elif not _supervisor_alive(_read_state_quietly(run_dir)):
                     break  # the launcher is gone: nothing more will come
                 else:
                     time.sleep(0.2)
         except KeyboardInterrupt:
             pass
+        finally:
+            log.close()
     return 0
+
+
+def rotated(log: IO[str], path: Path) -> bool:
+    """``path`` is another file than the open ``log`` now (the supervisor rotated it and a new
+    one has begun)."""
+    try:
+        return os.stat(path).st_ino != os.fstat(log.fileno()).st_ino
+    except FileNotFoundError:
+        return False  # between the rotation's rename and the new file's first line
 
 
 # ---------------------------------------------------------------- config

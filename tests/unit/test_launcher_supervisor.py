@@ -6,6 +6,7 @@ import io
 import os
 from pathlib import Path
 
+from services.launcher.cli import rotated
 from services.launcher.supervisor import Console, _pump_output, rotate_log
 
 
@@ -35,3 +36,14 @@ def test_rotating_without_backups_starts_the_log_afresh(tmp_path):
     log_path.write_text("old\n")
     rotate_log(str(log_path), backups=0)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_follower_of_the_log_sees_the_rotation(tmp_path):
+    log_path = tmp_path / "svc.log"
+    log_path.write_text("before\n")
+    with open(log_path) as followed:
+        assert not rotated(followed, log_path)
+        rotate_log(str(log_path), backups=1)
+        assert not rotated(followed, log_path)  # renamed, the new file not begun yet
+        log_path.write_text("after\n")
+        assert rotated(followed, log_path)
