@@ -363,29 +363,29 @@ def logs_main(argv: Sequence[str] | None = None) -> int:
     if not path.is_file():
         _error(f"{args.service or 'launcher'} has no log yet ({path})")
         return 1
-    with open(path, encoding="utf-8", errors="replace") as log:
+    log = open(path, encoding="utf-8", errors="replace")
+    try:
         text = log.read()
         if args.tail is not None:
             text = "".join(text.splitlines(keepends=True)[-args.tail:]) if args.tail > 0 else ""
         sys.stdout.write(text)
         sys.stdout.flush()
-        try:
-            while args.follow:
-                chunk = log.read()
-                if chunk:
-                    sys.stdout.write(chunk)
-                    sys.stdout.flush()
-                elif rotated(log, path):
-                    log.close()  # the rest was read above: go on with the new file
-                    log = open(path, encoding="utf-8", errors="replace")
-                elif not _supervisor_alive(_read_state_quietly(run_dir)):
-                    break  # the launcher is gone: nothing more will come
-                else:
-                    time.sleep(0.2)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            log.close()
+        while args.follow:
+            chunk = log.read()
+            if chunk:
+                sys.stdout.write(chunk)
+                sys.stdout.flush()
+            elif rotated(log, path):
+                log.close()  # the rest was read above: go on with the new file
+                log = open(path, encoding="utf-8", errors="replace")
+            elif not _supervisor_alive(_read_state_quietly(run_dir)):
+                break  # the launcher is gone: nothing more will come
+            else:
+                time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        log.close()
     return 0
 
 

@@ -26,7 +26,7 @@ class HostStallMeter:
     records each wake-up later than ``threshold_s`` (on a shared VM the host sometimes stops
     every process for a few hundred ms; a latency measured across such a stop measures it).
 
-    Use as a context manager; :meth:`stalls_ms` gives the stalls that ended in a window.
+    Use as a context manager; :meth:`stalls_ms` gives the stalls that overlap a window.
     """
 
     def __init__(self, period_s: float = 0.005, threshold_s: float = 0.05):
