@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Callable
 
+from services.common.math_threads import limit_math_threads
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BENCH_DIR = REPO_ROOT / "tests" / "bench"
 
@@ -56,6 +58,11 @@ def bench_main(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        limit_math_threads()  # the demo's runner and the benchmarks share the CPU with the cell
+    except ValueError as e:
+        print(f"swerve: {e}", file=sys.stderr)
+        return 2
     commands = dict(COMMANDS, bench=("run a benchmark: swerve bench AREA --json", bench_main))
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
         print("usage: swerve COMMAND [ARGS...]\n\ncommands:")

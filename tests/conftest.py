@@ -20,9 +20,13 @@ from pathlib import Path
 import pytest
 
 from services.common.bus import Bus, BusConfig
+from services.common.math_threads import limit_math_threads
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DATA_DIR = Path(os.environ.get("SWERVE_DATA_DIR", REPO_ROOT.parent / "shared" / "data"))
+
+# The test run shares the CPU with the cells it starts, as the services do with each other.
+limit_math_threads()
 
 
 def free_port() -> int:

@@ -20,6 +20,7 @@ from schemas import keys
 
 from .bus import Bus, BusConfig
 from .config import from_dict, load_yaml
+from .math_threads import limit_math_threads
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,7 @@ def service_main(
         stream=sys.stderr,
     )
     try:
+        math_threads = limit_math_threads()
         file_data = load_yaml(args.config) if args.config else {}
         args.settings = {k: v for k, v in file_data.items() if k not in ("bus", "prefix")}
         bus_config = bus_config_from_args(args, file_data)
@@ -96,7 +98,7 @@ def service_main(
     signal.signal(signal.SIGINT, on_signal)
     bus = Bus(bus_config, service=name)
     try:
-        log.info("up on prefix %s (%s)", bus.prefix, bus_config.mode)
+        log.info("up on prefix %s (%s), math library threads %s", bus.prefix, bus_config.mode, math_threads)
         run(bus, args, stop)
         return 0
     except Exception:
