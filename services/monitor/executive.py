@@ -95,11 +95,18 @@ class MonitorConfig:
         Joint speeds below this count as at rest (plans start from a resting arm).
     splice_lead_s : float or None
         Least time ahead on the predicted stop at which an avoiding plan leaves the running
-        path, s (None: always plan at rest). The lead used is 1.5 × the median of the last
-        five plan round trips plus two control periods (the time the plan, its re-check and the
-        command take), at least this and at most ``splice_lead_max_s``. The median, not the
-        slowest: one slow plan would otherwise delay the next reactions, and a plan later than
-        the lead only falls back to planning at rest.
+        path, s (None: always plan at rest). The lead used is the newest state's age, plus
+        ``splice_round_trip_factor`` × the median of the last five plan round trips (from the
+        decision until the re-checked answer goes to the bridge), plus one control period (the
+        command's way to the bridge and the tick it waits for); at least this and at most
+        ``splice_lead_max_s``. The median, not the slowest: one slow plan would otherwise
+        delay the next reactions, and a plan later than the lead only falls back to planning
+        at rest.
+    splice_round_trip_factor : float
+        How much longer than the median round trip a plan is given (>= 1). A late plan costs
+        a stop and a plan from rest (about 150 ms more). In the simulated 2-core cell, 1.25
+        missed the splice in 3 of 20 box drops with a median reaction of 88-96 ms, 1.5 in 1 of
+        10 with 108 ms (BENCHMARKS.md).
     splice_lead_max_s : float
         Longest lead: beyond it the arm is nearly at rest and planning at rest costs little.
     splice_min_rate : float
@@ -134,6 +141,7 @@ class MonitorConfig:
     rest_speed_rad_s: float = 1e-3
     splice_lead_s: float | None = 0.04
     splice_lead_max_s: float = 0.15
+    splice_round_trip_factor: float = 1.25
     splice_min_rate: float = 0.05
     first_plan_round_trip_s: float = 0.04
     replan_dt_s: float = 0.02
@@ -154,6 +162,8 @@ class MonitorConfig:
             value = getattr(self, name)
             if value is not None and not value > 0.0:
                 raise ValueError(f"monitor.{name}: expected > 0 s or null, got {value}")
+        if not self.splice_round_trip_factor >= 1.0:
+            raise ValueError(f"monitor.splice_round_trip_factor: expected >= 1, got {self.splice_round_trip_factor}")
         if not 0.0 < self.splice_min_rate <= 1.0:
             raise ValueError(f"monitor.splice_min_rate: expected a share in (0, 1], got {self.splice_min_rate}")
 
@@ -432,7 +442,10 @@ class Executive:
                 self._log_event(inputs.now_ns, f"goal covered by obstacle {collision.obstacle_id}")
             elif collision.is_tool:
                 self.state = "stopping"
-                self._log_event(inputs.now_ns, f"tool collision ahead ({collision.link}, obstacle {collision.obstacle_id}, {collision.distance_along_path_m:.3f} m): replan")
+                frame_age_ms = (inputs.robot_now_ns() - obstacles.source_stamp_ns) * 1e-6
+                self._log_event(inputs.now_ns, f"tool collision ahead ({collision.link}, obstacle {collision.obstacle_id}, "
+                                               f"{collision.distance_along_path_m:.3f} m; its frame {frame_age_ms:.0f} ms old, "
+                                               f"checked in {self.last_check_ms:.1f} ms): replan")
                 stop = self._stop(f"collision ahead: {collision.link}")
                 query = self._splice_query(run, js, inputs.state_age_ns(), obstacles, collision)
                 if query is None:
@@ -502,10 +515,16 @@ class Executive:
     def on_plan(self, response: schemas.PlanResponse | None, obstacles: schemas.ObstacleSet | None, js, now_ns: int) -> list:
         """The planner's answer (None: no answer in time): re-check it, then execute it (spliced
         into the moving arm when it was asked for as a continuation)."""
+        t0 = time.perf_counter()
+        actions = self._take_plan(response, obstacles, js, now_ns)
+        if response is not None and self._plan_asked_ns:
+            # Until the re-checked answer can go to the bridge: what a splice lead must cover.
+            self._plan_round_trips_s.append((now_ns - self._plan_asked_ns) * 1e-9 + time.perf_counter() - t0)
+        return actions
+
+    def _take_plan(self, response: schemas.PlanResponse | None, obstacles: schemas.ObstacleSet | None, js, now_ns: int) -> list:
         self._awaiting = ""
         splice, self._splice = self._splice, None
-        if response is not None and self._plan_asked_ns:
-            self._plan_round_trips_s.append((now_ns - self._plan_asked_ns) * 1e-9)
         run = self.run
         if run is None or self.state != "replanning":
             return []
@@ -604,7 +623,8 @@ class Executive:
         lead_s = run_on_s
         seen = self._plan_round_trips_s
         round_trip_s = float(np.median(seen)) if seen else cfg.first_plan_round_trip_s
-        wanted_s = min(max(1.5 * round_trip_s + 2 * period_s, cfg.splice_lead_s), cfg.splice_lead_max_s)
+        wanted_s = state_age_ns * 1e-9 + cfg.splice_round_trip_factor * round_trip_s + period_s
+        wanted_s = min(max(wanted_s, cfg.splice_lead_s), cfg.splice_lead_max_s)
         # As far along as wanted, but no later than s_limit: a plan that comes sooner than
         # feared is still in time.
         while lead_s < wanted_s - 1e-9:

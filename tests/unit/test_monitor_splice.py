@@ -127,9 +127,9 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     # The continuation starts on the running path, ahead of the arm, with the path's velocity.
     times, positions = np.asarray(cell.demo.times), np.asarray(cell.demo.positions)
     splice_at_s, lead_s = cell.ex._splice.at_s, cell.ex._splice.lead_s
-    # Before any plan: the guess of 1.5 x 40 ms + 2 periods (in whole periods), cut where the
-    # decelerating arm would fall below 5 % of the path's speed.
-    assert 0.04 <= lead_s <= 1.5 * MonitorConfig().first_plan_round_trip_s + 3 * 0.008 + 1e-9
+    # Before any plan: the state's age (a period here) + 1.25 x the guess of 40 ms + a period,
+    # in whole periods, cut where the decelerating arm would fall below 5 % of the path's speed.
+    assert 0.04 <= lead_s <= 0.008 + 1.25 * MonitorConfig().first_plan_round_trip_s + 2 * 0.008 + 1e-9
     assert splice_at_s > at_trigger.trajectory_time_s
     k = int(np.searchsorted(times, splice_at_s, side="right") - 1)
     np.testing.assert_allclose(request.start, positions[k] + (splice_at_s - times[k]) * (positions[k + 1] - positions[k]) / (times[k + 1] - times[k]), atol=1e-12)
@@ -261,7 +261,7 @@ def test_the_splice_lead_follows_the_measured_plan_round_trips_not_the_first_gue
         if any(c.action == "stop" for c in cell.sent[sent:]):
             break
     assert len(cell.plan_requests) == 2 and cell.ex._splice is not None, (cell.ex.state, cell.ex.stats.events, [c.action for c in cell.sent])
-    assert cell.ex._splice.lead_s <= max(0.04, 1.5 * round_trip_s + 2 * 0.008) + 0.008 + 1e-9  # whole periods
+    assert cell.ex._splice.lead_s <= max(0.04, 0.008 + 1.25 * round_trip_s + 0.008) + 0.008 + 1e-9  # whole periods
     assert cell.ex._splice.lead_s < guessed_lead_s  # the guess of 0.1 s asked for more
 
 
@@ -285,3 +285,13 @@ def test_an_older_state_leaves_the_plan_less_time_and_the_hand_over_is_reached_b
     while s < splices[16].at_s:
         s, rate = coast(times, positions, s, rate, 0.0, cell.ex.follower, 0.008)
         assert rate >= 0.05
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"splice_round_trip_factor": 0.9}, "monitor.splice_round_trip_factor: expected >= 1, got 0.9"),
+    ({"splice_lead_s": 0.2}, r"monitor.splice_lead_max_s: expected >= splice_lead_s \(0.2 s\), got 0.15"),
+    ({"splice_min_rate": 0.0}, r"monitor.splice_min_rate: expected a share in \(0, 1\], got 0.0"),
+])
+def test_splice_settings_out_of_range_are_refused_with_the_reason(settings, message):
+    with pytest.raises(ValueError, match=message):
+        MonitorConfig(**settings)
