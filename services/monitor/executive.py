@@ -113,10 +113,11 @@ class MonitorConfig:
         The hand-over point is no later than where the arm still moves at this share of the
         path's speed; when that leaves less than ``splice_lead_s``, the plan starts from rest.
     first_plan_round_trip_s : float
-        Plan round trip assumed for the splice lead until one has been measured, s (a
-        simulated cell on a 2-core machine answers in 15-55 ms). Rather short than long: a
-        late hand-over leaves the detour less room, so its first step can jump in velocity
-        (which the bridge refuses); a plan later than the lead falls back to planning at rest.
+        Plan round trip assumed for the splice lead until one has been measured, s. The first
+        plan of a cell is often one of its slowest (a simulated cell on a 2-core machine:
+        30-70 ms from the decision over 8 cells, later ones mostly 25-45 ms); with 0.04 s the
+        first box drop missed the splice in 3 of 8 rounds. Not much longer: a late hand-over leaves the detour less room,
+        so its first step can jump in velocity (which the bridge refuses).
     replan_dt_s : float
         Time step of the avoiding plans asked for from rest, s; the rest of the path goes to the
         planner sampled no finer, for continuations too. Twice the planner's default (0.01 s),
@@ -148,7 +149,7 @@ class MonitorConfig:
     splice_lead_max_s: float = 0.15
     splice_round_trip_factor: float = 1.25
     splice_min_rate: float = 0.05
-    first_plan_round_trip_s: float = 0.04
+    first_plan_round_trip_s: float = 0.06
     replan_dt_s: float = 0.02
     splice_dt_s: float = 0.01
     splice_fine_s: float = 0.2

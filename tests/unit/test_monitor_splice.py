@@ -228,11 +228,12 @@ def test_the_real_planner_answers_a_box_dropped_ahead_with_a_splice_the_bridge_a
     (request,) = cell.plan_requests
     response = core.plan(request, model, collision_model)
     assert response.status == "ok", response.message
-    # 0.2 s at the continuation's step, then at the plans' from rest (the timing may stretch both
+    # 0.2 s at the continuation's step, then at the plans' from rest (the timing stretches both
     # where a joint would be too fast).
     steps_s = np.diff(response.trajectory.times)
-    assert np.median(steps_s[:20]) == pytest.approx(0.01, rel=0.1)
-    assert np.median(steps_s[20:]) == pytest.approx(0.02, rel=0.1)
+    assert np.all(steps_s[:20] >= 0.01 - 1e-9) and np.all(steps_s[20:-1] >= 0.02 - 1e-9)  # the last: to the end
+    assert np.median(steps_s[:20]) < 0.75 * np.median(steps_s[20:])
+    assert len(steps_s) < 20 + (response.trajectory.times[-1] - response.trajectory.times[20]) / 0.02 + 1
     cell.carry_out(cell.ex.on_plan(response, schemas.ObstacleSet(obstacles=cell.obstacles), cell.states[-1], cell.clock.now_ns()))
     assert cell.sent[-1].splice_at_s is not None and cell.ex.stats.splices == 1, cell.ex.stats.events
     for _ in range(600):
