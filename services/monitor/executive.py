@@ -128,11 +128,6 @@ class MonitorConfig:
         the arm's velocity on (the bridge allows 0.1 rad/s of difference), and a detour that
         bends away right after the hand-over changes the first step's velocity by about dt²
         (at 0.02 s the bridge refused about a third of them in the simulated cell).
-    splice_fine_s : float
-        A continuation keeps that step for its first this many seconds only, then comes at
-        ``replan_dt_s`` (the planner's ``fine_output_s`` / ``output_step_s``): its detour bends
-        away right after the hand-over, and half the points after it make the answer about a
-        millisecond sooner alone and its re-check and transfer shorter.
     """
 
     trigger_distance_m: float = 0.25
@@ -152,7 +147,6 @@ class MonitorConfig:
     first_plan_round_trip_s: float = 0.06
     replan_dt_s: float = 0.02
     splice_dt_s: float = 0.01
-    splice_fine_s: float = 0.2
 
     def __post_init__(self):
         for name in ("trigger_distance_m", "perception_max_age_ms", "state_max_age_ms", "replan_retry_s", "replan_dt_s",
@@ -169,8 +163,6 @@ class MonitorConfig:
             value = getattr(self, name)
             if value is not None and not value > 0.0:
                 raise ValueError(f"monitor.{name}: expected > 0 s or null, got {value}")
-        if not self.splice_fine_s >= self.splice_dt_s:
-            raise ValueError(f"monitor.splice_fine_s: expected >= splice_dt_s ({self.splice_dt_s} s), got {self.splice_fine_s}")
         if not self.splice_round_trip_factor >= 1.0:
             raise ValueError(f"monitor.splice_round_trip_factor: expected >= 1, got {self.splice_round_trip_factor}")
         if not 0.0 < self.splice_min_rate <= 1.0:
@@ -655,7 +647,6 @@ class Executive:
         return PlanQuery(schemas.PlanRequest(
             kind="avoid", demo=demo, start=q_at, start_pose=pose_at, start_velocity=velocity_at,
             goal=demo.poses[-1], obstacles=list(obstacles.obstacles), dt=cfg.splice_dt_s,
-            params={"fine_output_s": cfg.splice_fine_s, "output_step_s": cfg.replan_dt_s},
         ))
 
     def _can_still_splice(self, splice: Splice, js: schemas.JointState | None) -> bool:

@@ -73,12 +73,6 @@ class PlannerParams:
     start_pose_tolerance_m, start_pose_tolerance_rad : a request's start_pose must agree this
         well with the FK of its start joints (the plan starts exactly at the joints, which the
         robot bridge requires).
-    output_step_s, fine_output_s : the answer keeps every step of the request's dt for its
-        first fine_output_s, then one point per output_step_s (rounded to whole steps; 0:
-        every step) and the last. The rollout integrates at dt either way; fewer points cost
-        less IK, re-check and transfer, and the robot bridge interpolates between them. A
-        continuation of a moving arm keeps its first steps fine: the first must carry the
-        arm's velocity on.
     """
 
     clearance_m: float = 0.03
@@ -92,8 +86,6 @@ class PlannerParams:
     settle_fraction: float = 0.5
     start_pose_tolerance_m: float = 2e-3
     start_pose_tolerance_rad: float = 0.02
-    output_step_s: float = 0.0
-    fine_output_s: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -193,29 +185,6 @@ def plan(request: schemas.PlanRequest, robot_model: RobotModel,
     return job.run(t0)
 
 
-def output_indices(times_s: np.ndarray, dt_s: float, fine_s: float, step_s: float) -> np.ndarray:
-    """The points a plan answers with: every one within fine_s of the first, then one per
-    step_s (rounded to whole steps of dt_s), and the last.
-
-    Parameters
-    ----------
-    times_s : (N,) s, increasing, on a grid of dt_s.
-    dt_s, fine_s, step_s : s (step_s 0: every point).
-
-    Returns
-    -------
-    (M,) int, increasing, from 0 to N − 1.
-    """
-    n = len(times_s)
-    stride = max(1, round(step_s / dt_s)) if step_s > 0.0 else 1
-    if stride == 1 or n < 2:
-        return np.arange(n)
-    fine = max(1, int(np.searchsorted(times_s, times_s[0] + fine_s + 1e-9 * dt_s, side="right")))
-    coarse = np.arange(fine - 1 + stride, n, stride)
-    last = [] if len(coarse) and coarse[-1] == n - 1 else [n - 1]
-    return np.concatenate([np.arange(fine), coarse, last]).astype(int)
-
-
 def cube_obstacle(center, size_m: float, obstacle_id: int = 1) -> schemas.Obstacle:
     """A cube of edge size_m centred at center (3,), as perception would report it."""
     c = np.asarray(center, dtype=float)
@@ -307,11 +276,6 @@ class _Plan:
             params.dmp, stiffness=max(params.dmp.stiffness,
                                       (params.planner.min_natural_frequency_rad_s * self.tau_s) ** 2))
 
-    def kept(self, times_s: np.ndarray) -> np.ndarray:
-        """Indices of the rollout points the answer keeps (PlannerParams.output_step_s)."""
-        p = self.params.planner
-        return output_indices(times_s, self.dt_s, p.fine_output_s, p.output_step_s)
-
     def finish(self, t0: float, times: np.ndarray, poses: np.ndarray, positions: np.ndarray,
                clearance_m: float | None) -> schemas.PlanResponse:
         path = schemas.CartesianPath(times=times, poses=poses)
@@ -366,8 +330,8 @@ class _AvoidPlan(_Plan):
             for rollout in rollouts:
                 outcome = self.convert(rollout)
                 if not isinstance(outcome, _Failure):
-                    joints, poses, clearance = outcome
-                    return self.finish(t0, joints.times_s, poses, joints.positions, clearance)
+                    joints, clearance = outcome
+                    return self.finish(t0, joints.times_s, rollout.poses, joints.positions, clearance)
                 failures.append(outcome)
                 if not ends_checked:
                     ends_checked, refused = True, self.check_ends()
@@ -396,23 +360,20 @@ class _AvoidPlan(_Plan):
         return rollouts, detours.dropped
 
     def convert(self, rollout: CartesianRollout):
-        """(JointPath, its TCP poses, clearance lower bound) of a rollout that passes, else a
-        _Failure."""
+        """(JointPath, clearance lower bound) of a rollout that passes, else a _Failure."""
         p = self.params.planner
         if not rollout.converged:
             error = np.linalg.norm(rollout.poses[-1, :3] - self.goal_pose[:3])
             return _Failure("error", f"the path did not settle at the goal within {p.settle_fraction:g} τ "
                                      f"after τ = {self.tau_s:.2f} s (off by {error * 1000:.1f} mm)")
-        keep = self.kept(rollout.times_s)
-        poses = rollout.poses[keep]
-        joints = ik_path.joint_path(self.model, rollout.times_s[keep], poses, self.start_q,
+        joints = ik_path.joint_path(self.model, rollout.times_s, rollout.poses, self.start_q,
                                     p.speed_fraction, p.max_time_scale)
         if not joints.ok:
             return _Failure("unreachable", joints.message, int(len(joints.unreachable_indices)))
         hit, clearance = self.recheck(joints.positions)
         if hit is not None:
             return _Failure("collision", _hit_message(hit, f"at waypoint {hit.index}"))
-        return joints, poses, clearance
+        return joints, clearance
 
     def check_ends(self) -> _Failure | None:
         """Why the start or the goal is refused: the arm within clearance_m of an obstacle there,
@@ -462,13 +423,12 @@ class _JointPlan(_Plan):
                               settle_fraction=p.settle_fraction, start_velocity=self.start_velocity)
         if not rollout.converged:
             return _reply("error", f"the joint DMP did not settle at the goal within {p.settle_fraction:g} τ", t0)
-        keep = self.kept(rollout.times_s)
-        q, rollout_times_s = rollout.positions[keep], rollout.times_s[keep]
+        q = rollout.positions
         outside = np.flatnonzero(np.any((q < self.model.position_lower_rad) | (q > self.model.position_upper_rad), axis=1))
         if len(outside):
             return _reply("unreachable", f"{len(outside)} points outside the joint limits at indices "
                                          f"{outside[:10].tolist()}", t0, ik_failures=int(len(outside)))
-        times, scale, worst = ik_path.limited_times(self.model, rollout_times_s, q, self.start_q, p.speed_fraction)
+        times, scale, worst = ik_path.limited_times(self.model, rollout.times_s, q, self.start_q, p.speed_fraction)
         if scale > p.max_time_scale:
             return _reply("unreachable", f"joint step {worst} needs the plan slowed ×{scale:.1f} "
                                          f"(at most ×{p.max_time_scale:g})", t0)

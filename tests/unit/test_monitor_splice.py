@@ -138,7 +138,6 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     # The rest of the 8 ms recording goes to the planner at 0.02 s, the plan at 0.01 s.
     step_s = MonitorConfig().replan_dt_s
     assert request.dt == MonitorConfig().splice_dt_s and np.all(np.diff(request.demo.times) > 0.0)
-    assert request.params == {"fine_output_s": 0.2, "output_step_s": step_s}  # fine only where it bends away
     assert abs(len(request.demo.times) - request.demo.times[-1] / step_s) <= 2
     np.testing.assert_allclose(request.demo.times[-1], times[-1] - splice_at_s, atol=1e-12)
 
@@ -228,12 +227,6 @@ def test_the_real_planner_answers_a_box_dropped_ahead_with_a_splice_the_bridge_a
     (request,) = cell.plan_requests
     response = core.plan(request, model, collision_model)
     assert response.status == "ok", response.message
-    # 0.2 s at the continuation's step, then at the plans' from rest (the timing stretches both
-    # where a joint would be too fast).
-    steps_s = np.diff(response.trajectory.times)
-    assert np.all(steps_s[:20] >= 0.01 - 1e-9) and np.all(steps_s[20:-1] >= 0.02 - 1e-9)  # the last: to the end
-    assert np.median(steps_s[:20]) < 0.75 * np.median(steps_s[20:])
-    assert len(steps_s) < 20 + (response.trajectory.times[-1] - response.trajectory.times[20]) / 0.02 + 1
     cell.carry_out(cell.ex.on_plan(response, schemas.ObstacleSet(obstacles=cell.obstacles), cell.states[-1], cell.clock.now_ns()))
     assert cell.sent[-1].splice_at_s is not None and cell.ex.stats.splices == 1, cell.ex.stats.events
     for _ in range(600):

@@ -187,7 +187,6 @@ def test_joint_space_plan_through_an_obstacle_is_a_collision(robot, demo):
     (dict(params={"margin": 0.1}), "unknown parameters"),
     (dict(params={"margin_m": -1.0}), "margin_m"),
     (dict(params={"n_basis": 1}), "n_basis"),
-    (dict(params={"output_step_s": -0.02}), "output_step_s"),
     (dict(start=np.full(6, np.nan)), "start"),
     (dict(start_velocity=np.full(6, np.inf)), "start_velocity"),
     (dict(start=np.full(6, 10.0)), "joint limits"),
@@ -249,44 +248,3 @@ def test_tcp_twist_matches_the_path(robot, demo):
     np.testing.assert_allclose(linear, (tcp[k + 1, :3] - tcp[k - 1, :3]) / (t[k + 1] - t[k - 1]), atol=2e-3)
     turn = Rotation.from_quat(tcp[k + 1, 3:]) * Rotation.from_quat(tcp[k - 1, 3:]).inv()
     np.testing.assert_allclose(angular, turn.as_rotvec() / (t[k + 1] - t[k - 1]), atol=5e-3)
-
-
-def test_output_indices_keep_the_fine_start_then_every_stride_and_the_last():
-    times = np.arange(101) * 0.01  # 1 s at 0.01 s
-    np.testing.assert_array_equal(core.output_indices(times, 0.01, 0.2, 0.0), np.arange(101))
-    np.testing.assert_array_equal(core.output_indices(times, 0.01, 0.2, 0.01), np.arange(101))
-    kept = core.output_indices(times, 0.01, 0.2, 0.02)
-    np.testing.assert_array_equal(kept, np.concatenate([np.arange(21), np.arange(22, 101, 2)]))
-    kept = core.output_indices(times, 0.01, 0.0, 0.03)  # 100 is not on the stride: kept anyway
-    np.testing.assert_array_equal(kept, np.concatenate([np.arange(0, 100, 3), [100]]))
-    np.testing.assert_array_equal(core.output_indices(times[:1], 0.01, 0.2, 0.02), [0])
-
-
-@pytest.mark.parametrize("kind", ["avoid", "dmp"])
-def test_a_thinned_answer_is_the_full_plan_at_fewer_points(robot, demo, kind):
-    """output_step_s keeps the plan: the same points where it keeps them, fine at the start,
-    and the same clearance; only the points in between are left out."""
-    cube = cube_obstacle(OBSTACLE_ABOVE, 0.1)
-    if kind == "avoid":
-        full_request = _avoid(demo, [cube])
-    else:
-        full_request = schemas.PlanRequest(kind="dmp", demo=schemas.JointTrajectory(times=demo.times_s, positions=demo.joints),
-                                           start=demo.joints[0], goal=demo.joints[-1] + 0.02)
-    full = core.plan(full_request, *robot)
-    thin = core.plan(dataclasses.replace(full_request, params={"output_step_s": 0.02, "fine_output_s": 0.2}), *robot)
-    assert full.status == thin.status == "ok", (full.message, thin.message)
-    _assert_consistent(thin, robot, demo.joints[0])
-    t_full, t_thin = full.trajectory.times, thin.trajectory.times
-    assert len(t_thin) < 0.55 * len(t_full)
-    np.testing.assert_allclose(np.diff(t_thin[:21]), 0.01, atol=1e-9)
-    np.testing.assert_allclose(np.diff(t_thin[21:-1]), 0.02, atol=1e-9)
-    kept = np.searchsorted(t_full, t_thin - 1e-9)
-    np.testing.assert_allclose(t_full[kept], t_thin, atol=1e-9)
-    np.testing.assert_allclose(full.trajectory.positions[kept], thin.trajectory.positions, atol=1e-9)
-    # What the points in between would show: the thinned plan's clearance from the cube (exact,
-    # at its points) overstates the full plan's by a few mm at most.
-    clearance = [collision.check_trajectory(robot[1], r.trajectory.positions, [cube], stop_at_first=False,
-                                            exact_clearance=True).min_clearance_m for r in (full, thin)]
-    assert clearance[0] - 1e-9 <= clearance[1] <= clearance[0] + 0.003
-    if kind == "avoid":
-        assert thin.min_clearance_m >= 0.03  # the planner's clearance_m, on the broad phase's bound
