@@ -95,13 +95,13 @@ class MonitorConfig:
         Joint speeds below this count as at rest (plans start from a resting arm).
     splice_lead_s : float or None
         Least time ahead on the predicted stop at which an avoiding plan leaves the running
-        path, s (None: always plan at rest). The lead used is the newest state's age, plus
-        ``splice_round_trip_factor`` × the median of the last five plan round trips (from the
-        decision until the re-checked answer goes to the bridge), plus one control period (the
-        command's way to the bridge and the tick it waits for); at least this and at most
-        ``splice_lead_max_s``. The median, not the slowest: one slow plan would otherwise
-        delay the next reactions, and a plan later than the lead only falls back to planning
-        at rest.
+        path, s (None: always plan at rest). The lead used is the newest state's age once the
+        triggering frame is checked, plus ``splice_round_trip_factor`` × the median of the last
+        five plan round trips (from then until the re-checked answer can go to the bridge),
+        plus one control period (the command's way to the bridge and the tick it waits for);
+        at least this and at most ``splice_lead_max_s``. The median, not the slowest: one slow
+        plan would otherwise delay the next reactions, and a plan later than the lead only
+        falls back to planning at rest.
     splice_round_trip_factor : float
         How much longer than the median round trip a plan is given (>= 1). A late plan costs
         a stop and a plan from rest (about 150 ms more). In the simulated 2-core cell, 1.25
@@ -448,12 +448,15 @@ class Executive:
                                                f"{collision.distance_along_path_m:.3f} m; its frame {frame_age_ms:.0f} ms old, "
                                                f"checked in {self.last_check_ms:.1f} ms): replan")
                 stop = self._stop(f"collision ahead: {collision.link}")
-                query = self._splice_query(run, js, inputs.state_age_ns(), obstacles, collision)
+                # The check took its time (a few ms, tens in a slow spell of the host): the state
+                # is that much older now, which the lead must cover, and the round trip starts here.
+                checked_ns = int(self.last_check_ms * 1e6)
+                query = self._splice_query(run, js, inputs.state_age_ns() + checked_ns, obstacles, collision)
                 if query is None:
                     return [stop]
                 self.state = "replanning"
                 self._awaiting = "plan"
-                self._plan_asked_ns = inputs.now_ns
+                self._plan_asked_ns = inputs.now_ns + checked_ns
                 return [stop, query]
             else:
                 self.state = "waiting"
@@ -475,7 +478,7 @@ class Executive:
                 self.state = "target_blocked"
                 return []
             self._awaiting = "plan"
-            self._plan_asked_ns = inputs.now_ns
+            self._plan_asked_ns = inputs.now_ns + int(self.last_check_ms * 1e6)
             return [PlanQuery(self._plan_request(run, js, obstacles))]
 
         if self.state in ("waiting", "target_blocked"):

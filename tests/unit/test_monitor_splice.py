@@ -8,6 +8,9 @@ the answer, so the answer passes the re-check). No Zenoh.
 
 from __future__ import annotations
 
+import time
+import types
+
 import numpy as np
 import pytest
 
@@ -109,6 +112,27 @@ class BridgeCell:
             if any(c.action == "stop" for c in self.sent):
                 return len(self.states) - 1
         raise AssertionError(f"no stop; events {self.ex.stats.events}")
+
+
+def fix_check_time(monkeypatch, check_s: float) -> None:
+    """Every check the executive runs takes check_s on its clock: set, not measured, so that a
+    cold first check on a busy machine does not change the leads a test sees."""
+    from services.monitor import checks, executive
+
+    clock = types.SimpleNamespace(s=0.0)
+    check = checks.first_collision_ahead
+
+    def timed(*args, **kwargs):
+        clock.s += check_s
+        return check(*args, **kwargs)
+
+    monkeypatch.setattr(checks, "first_collision_ahead", timed)
+    monkeypatch.setattr(executive, "time", types.SimpleNamespace(perf_counter=lambda: clock.s, time_ns=time.time_ns))
+
+
+@pytest.fixture(autouse=True)
+def steady_check_time(monkeypatch):
+    fix_check_time(monkeypatch, 0.001)
 
 
 def place_box_ahead(cell: BridgeCell, fraction=0.45) -> None:
@@ -265,19 +289,20 @@ def test_the_splice_lead_follows_the_measured_plan_round_trips_not_the_first_gue
     assert cell.ex._splice.lead_s < guessed_lead_s  # the guess of 0.1 s asked for more
 
 
-def test_an_older_state_leaves_the_plan_less_time_and_the_hand_over_is_reached_by_the_earliest_stop(world):
+def test_an_older_state_moves_the_hand_over_on_by_its_age_and_it_is_reached_by_the_earliest_stop(world):
     splices = {}
     for age_ms in (0, 16):
-        cell = BridgeCell(world)
+        # A short first guess, so the lead stays short of where the braking arm gets too slow.
+        cell = BridgeCell(world, first_plan_round_trip_s=0.02)
         place_box_ahead(cell)
         trigger = cell.run_until_triggered(state_age_ns=age_ms * 1_000_000)
         assert cell.ex._splice is not None, cell.ex.stats.events
         splices[age_ms] = cell.ex._splice
         state = cell.states[trigger - 1]  # the newest state the executive had (the same in both)
-    # The arm runs on at its rate for the state's age before the stop can act: it reaches the
-    # hand-over point sooner, and the plan is given that much less time.
-    assert splices[16].lead_s < splices[0].lead_s
-    assert splices[16].at_s >= splices[0].at_s
+    # The state's age has gone by before the plan is asked for: the plan is given the same time,
+    # so the lead counted from the state is that much longer (in whole control periods).
+    assert splices[16].lead_s >= splices[0].lead_s + 0.016 - 0.008 - 1e-9
+    assert splices[16].at_s > splices[0].at_s
     # However soon the stop acts, the arm still moves where it is handed over: braking from
     # the state at once, it passes the hand-over point at 5 % of the path's speed or more.
     times, positions = np.asarray(cell.demo.times), np.asarray(cell.demo.positions)
@@ -295,3 +320,21 @@ def test_an_older_state_leaves_the_plan_less_time_and_the_hand_over_is_reached_b
 def test_splice_settings_out_of_range_are_refused_with_the_reason(settings, message):
     with pytest.raises(ValueError, match=message):
         MonitorConfig(**settings)
+
+
+def test_a_slow_check_of_the_triggering_frame_counts_in_the_lead(world, monkeypatch):
+    """The arm moves on while the check runs (tens of ms in a slow spell of the host): the
+    hand-over point moves on by the check's time, the plan keeps its time."""
+    splices = {}
+    for check_s in (0.0, 0.015):
+        fix_check_time(monkeypatch, check_s)
+        cell = BridgeCell(world, first_plan_round_trip_s=0.02)
+        place_box_ahead(cell, fraction=0.4)
+        cell.run_until_triggered()
+        assert cell.ex._splice is not None, cell.ex.stats.events
+        assert cell.ex.last_check_ms == pytest.approx(check_s * 1e3)
+        splices[check_s] = cell.ex._splice
+        monkeypatch.undo()
+    fast, slow = splices[0.0], splices[0.015]
+    assert slow.lead_s >= fast.lead_s + 0.015 - 0.008 - 1e-9  # in whole control periods
+    assert slow.at_s > fast.at_s
