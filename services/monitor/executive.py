@@ -114,10 +114,12 @@ class MonitorConfig:
         path's speed; when that leaves less than ``splice_lead_s``, the plan starts from rest.
     first_plan_round_trip_s : float
         Plan round trip assumed for the splice lead until one has been measured, s. The first
-        plan of a cell is often one of its slowest (a simulated cell on a 2-core machine:
-        30-70 ms from the decision over 8 cells, later ones mostly 25-45 ms); with 0.04 s the
-        first box drop missed the splice in 3 of 8 rounds. Not much longer: a late hand-over leaves the detour less room,
-        so its first step can jump in velocity (which the bridge refuses).
+        plans of a cell are often its slowest (a simulated cell on a 2-core machine: 30-120 ms
+        from the decision, later ones mostly 20-45 ms), yet a longer guess did not help: the
+        first box drop missed the splice in 3 of 10 cells with 0.04 s and in 8 of 13 with
+        0.06 s (in a slower hour). Rather short than long: a late hand-over leaves the detour
+        less room, so its first step can jump in velocity (which the bridge refuses); a plan
+        later than the lead falls back to planning at rest.
     replan_dt_s : float
         Time step of the avoiding plans asked for from rest, s; the rest of the path goes to the
         planner sampled no finer, for continuations too. Twice the planner's default (0.01 s),
@@ -144,7 +146,7 @@ class MonitorConfig:
     splice_lead_max_s: float = 0.15
     splice_round_trip_factor: float = 1.25
     splice_min_rate: float = 0.05
-    first_plan_round_trip_s: float = 0.06
+    first_plan_round_trip_s: float = 0.04
     replan_dt_s: float = 0.02
     splice_dt_s: float = 0.01
 
