@@ -4,7 +4,8 @@
 Layout: ``<root>/<prefix-slug>/`` with ``state.json`` (supervisor and service PIDs and
 states), ``launcher.log`` (the supervisor's own events), ``logs/<service>.log`` (each line of
 the service's stdout and stderr with a UTC timestamp; rotated at 10 MiB to ``.log.1`` …
-``.log.3``, see ``supervisor.LOG_MAX_BYTES``) and ``lock`` (held by the running supervisor). ``<root>`` is ``$SWERVE_RUN_DIR`` or ``./.swerve/run``.
+``.log.3``, see ``supervisor.LOG_MAX_BYTES``) and ``lock`` (held by the running supervisor).
+``<root>`` is ``$SWERVE_RUN_DIR`` or ``./.swerve/run``.
 """
 
 from __future__ import annotations

@@ -425,6 +425,9 @@ class Executive:
             margin_m=cfg.clearance_margin_m, horizon_s=cfg.horizon_s,
         )
         self.last_check_ms = (time.perf_counter() - t0) * 1e3
+        # The check took its time (a few ms, tens in a slow spell of the host): the state is that
+        # much older when a plan is asked for, and the plan's round trip starts after it.
+        checked_ns = int(self.last_check_ms * 1e6)
         self.last_collision = collision
         triggering = collision is not None and collision.distance_along_path_m <= cfg.trigger_distance_m
         if inputs.new_obstacles:
@@ -450,9 +453,6 @@ class Executive:
                                                f"{collision.distance_along_path_m:.3f} m; its frame {frame_age_ms:.0f} ms old, "
                                                f"checked in {self.last_check_ms:.1f} ms): replan")
                 stop = self._stop(f"collision ahead: {collision.link}")
-                # The check took its time (a few ms, tens in a slow spell of the host): the state
-                # is that much older now, which the lead must cover, and the round trip starts here.
-                checked_ns = int(self.last_check_ms * 1e6)
                 query = self._splice_query(run, js, inputs.state_age_ns() + checked_ns, obstacles, collision)
                 if query is None:
                     return [stop]
@@ -480,7 +480,7 @@ class Executive:
                 self.state = "target_blocked"
                 return []
             self._awaiting = "plan"
-            self._plan_asked_ns = inputs.now_ns + int(self.last_check_ms * 1e6)
+            self._plan_asked_ns = inputs.now_ns + checked_ns
             return [PlanQuery(self._plan_request(run, js, obstacles))]
 
         if self.state in ("waiting", "target_blocked"):

@@ -5,8 +5,8 @@ Three measurements, each side by side with its peer in the same run:
 1. ms per rendered depth frame per mode. Ours: the render world the camera process uses
    (decimated collision meshes as visual geometry, no segmentation mask, no shadows),
    snapshot applied, depth converted to 16-bit units. Peer ``pybullet-visual-meshes``: the
-   same getCameraImage on the URDF's visual meshes with pybullet's default flags. Quality: the depth error at a
-   cube's projected centre against the cube's geometry.
+   same getCameraImage on the URDF's visual meshes with pybullet's default flags. Quality:
+   the depth error at a cube's projected centre against the cube's geometry.
 2. The 125 Hz control loop (SimArm read + servo on a real-time SimulatedClock) while the camera
    renders at the default rate. Ours: rendering in the spawned render process. Peer
    ``render-in-process``: the same renders in a thread of the control loop's process, which
