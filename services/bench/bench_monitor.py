@@ -33,6 +33,7 @@ against the brute-force GJK distances.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import time
@@ -229,7 +230,7 @@ def _show_console(viewer, url: str, page_open: bool) -> None:
         viewer.hide()
 
 
-def reaction_latency(runs: int, browser: bool = False) -> dict:
+def reaction_latency(runs: int, browser: bool = False, browser_cpu_share: float = 0.0) -> dict:
     """In the simulator: from the stamp of the first depth frame showing a box dropped onto
     the path, to the stop reaching the bridge (its JointState turns ``paused``) and to the
     avoiding trajectory starting (its JointState executes ``~avoid``). A whole cell of real
@@ -241,6 +242,9 @@ def reaction_latency(runs: int, browser: bool = False) -> dict:
     every other block of BROWSER_BLOCK drops (closed for the others), so the figures with and
     without a browser come from the same run; the console's CPU share is measured per drop
     (drawing the moving arm) and for CONSOLE_IDLE_S at rest, with and without the page open.
+    ``browser_cpu_share``: the browser's processes are capped at that share of one core (a
+    browser on another, slow machine: services/bench/browser.py; 0: not capped). The two
+    conditions are compared by Mann-Whitney U (:func:`with_against_without`).
     """
     import tempfile
     from pathlib import Path
@@ -248,29 +252,33 @@ def reaction_latency(runs: int, browser: bool = False) -> dict:
     from services.common.loopback import free_port
     from services.monitor.scenarios import SCENARIOS
 
-    from .browser import HeadlessBrowser
+    from .browser import CpuQuota, HeadlessBrowser
     from .cell import Cell
 
     url = f"http://127.0.0.1:{free_port()}" if browser else None
     console_cpu: list[float] = []  # per drop, share of one core
+    browser_cpu: list[float] = []  # per drop, share of one core
     idle_cpu: dict[str, float] = {}
-    with tempfile.TemporaryDirectory() as logs, HostStallMeter() as meter:
+    quota = CpuQuota(browser_cpu_share) if browser and browser_cpu_share > 0 else None
+    with tempfile.TemporaryDirectory() as logs, HostStallMeter() as meter, quota or contextlib.nullcontext():
         cell = Cell(Path(logs), console_http=url.removeprefix("http://") if url else None)
         viewer = None
         try:
             cell.runner.wait_for_cell(timeout_s=90.0)
             if browser:
                 console = cell.procs["console"].pid
-                viewer = HeadlessBrowser()
+                viewer = HeadlessBrowser(quota)
             reports, shown = [], []
             for drop in range(runs):
                 page_open = browser and (drop // BROWSER_BLOCK) % 2 == 1
                 if viewer is not None and page_open != (shown[-1] if shown else False):
                     _show_console(viewer, url, page_open)
                 cpu0, t0 = (process_cpu_s(console), time.monotonic()) if browser else (0.0, 0.0)
+                drawn0 = viewer.cpu_s() if viewer is not None else 0.0
                 reports.append(cell.runner.run(SCENARIOS["box_dropped"]))
                 if browser:
                     console_cpu.append((process_cpu_s(console) - cpu0) / (time.monotonic() - t0))
+                    browser_cpu.append((viewer.cpu_s() - drawn0) / (time.monotonic() - t0))
                 shown.append(page_open)
             if viewer is not None:
                 for page_open in (False, True):
@@ -290,10 +298,36 @@ def reaction_latency(runs: int, browser: bool = False) -> dict:
         for page_open, name in ((False, "without_browser"), (True, "with_browser")):
             picked = [i for i, s in enumerate(shown) if s == page_open]
             result[name] = {**reaction_summary([reports[i] for i in picked], [stalls[i] for i in picked]),
-                            "console_cpu_share_median": float(np.median([console_cpu[i] for i in picked]))}
+                            "console_cpu_share_median": float(np.median([console_cpu[i] for i in picked])),
+                            "browser_cpu_share_median": float(np.median([browser_cpu[i] for i in picked]))}
+        result["with_against_without"] = with_against_without(result["with_browser"], result["without_browser"])
         result["console_cpu_share_at_rest"] = idle_cpu
         result["browser_block"] = BROWSER_BLOCK
+        # The cap the browser ran under (None: none asked for, or no CPU cgroup could be made).
+        result["browser_cpu_share_cap"] = quota.share if quota is not None and quota.path is not None else None
     return result
+
+
+#: A difference with a larger Mann-Whitney p-value than this is within the run's noise.
+NOISE_P = 0.05
+
+
+def with_against_without(with_page: dict, without_page: dict) -> dict:
+    """The reactions with the page open against those without (two :func:`reaction_summary`
+    results of one run): per figure (stop, avoiding motion) both medians, their difference and
+    the two-sided Mann-Whitney U p-value; ``within_noise`` when no figure's p is below NOISE_P.
+    """
+    from scipy.stats import mannwhitneyu
+
+    figures = {}
+    for figure in ("stop_ms", "avoid_start_ms"):
+        a = [v for v in with_page[figure] if v is not None]
+        b = [v for v in without_page[figure] if v is not None]
+        p = float(mannwhitneyu(a, b, alternative="two-sided").pvalue) if a and b else None
+        figures[figure] = {"with_median": float(np.median(a)) if a else None,
+                           "without_median": float(np.median(b)) if b else None,
+                           "difference_ms": float(np.median(a) - np.median(b)) if a and b else None, "p": p}
+    return {**figures, "within_noise": all(f["p"] is not None and f["p"] >= NOISE_P for f in figures.values())}
 
 
 def reaction_summary(reports, stalls) -> dict:
@@ -350,16 +384,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--browser", action=_BrowserAvailable,
                         help="run the console too, a headless Chromium showing it for every other "
                              f"{BROWSER_BLOCK} drops: reactions and the console's CPU with and without it")
+    parser.add_argument("--browser-cpu-share", type=_cpu_share, default=BROWSER_CPU_SHARE, metavar="SHARE",
+                        help="cap the browser's processes at this share of one core, a browser on a slow "
+                             f"machine elsewhere (default {BROWSER_CPU_SHARE}; 0: uncapped, on the cell's cores)")
+
+
+#: The browser's cap in the benchmark: a quarter of one core (a slow laptop's software renderer).
+BROWSER_CPU_SHARE = 0.25
+
+
+def _cpu_share(text: str) -> float:
+    share = float(text)
+    if not 0.0 <= share <= os.cpu_count():
+        raise argparse.ArgumentTypeError(f"expected a share of one core in [0, {os.cpu_count()}], got {share}")
+    return share
 
 
 #: Issue 17's count of box drops for the reaction figures.
 DROPS = 50
 
 
-def run(quick: bool = False, drops: int = DROPS, browser: bool = False) -> dict:
+def run(quick: bool = False, drops: int = DROPS, browser: bool = False,
+        browser_cpu_share: float = BROWSER_CPU_SHARE) -> dict:
     """Run the benchmark; ``quick`` repeats less and skips the simulator's reaction latency
     (the end-to-end tests run that scenario); ``drops`` box drops for it, ``browser`` with the
-    console open for every other block of them (:func:`reaction_latency`)."""
+    console open for every other block of them, capped at ``browser_cpu_share`` of one core
+    (:func:`reaction_latency`)."""
     repeats, peer_repeats = (5, 1) if quick else (51, 3)
     model = load_robot()
     collision_model = RobotCollisionModel(model)
@@ -428,7 +478,7 @@ def run(quick: bool = False, drops: int = DROPS, browser: bool = False) -> dict:
             "colliding_waypoints": int(every.colliding.sum()),
             "max_clearance_error_m": float(np.max(np.abs(ours_link_min - brute_link_min))),
         },
-        "reaction_latency": None if quick else reaction_latency(drops, browser),
+        "reaction_latency": None if quick else reaction_latency(drops, browser, browser_cpu_share),
         "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                     "python": platform.python_version()},
     }

@@ -9,6 +9,12 @@ elsewhere would; the console itself (the cell's process serving it) keeps its pr
 Chromium leads a session of its own, and with Linux's autogroup scheduling a niceness counts
 only within its session's group: its group gets the niceness too (as the simulator's render
 process does, sim/camera.py), never this process's own group.
+
+A niceness does not keep a software renderer off the cell's cores when they are hyperthreads
+of one host core (BENCHMARKS.md, monitor: the stop came 16 ms later with a page open). With
+``cpu_share`` the browser's processes also go into a CPU cgroup of their own, capped at that
+share of one core (:class:`CpuQuota`): a browser on a slow laptop elsewhere, which the console
+must serve without the cell noticing, while the console itself runs unconfined in the cell.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from pathlib import Path
 from services.common import priority
 
 from . import missing_modules
+from .common import process_cpu_s
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 #: The page is drawn in software (no GPU): the first load may take long on a loaded machine.
@@ -78,6 +85,68 @@ def _lower_autogroup(pid: int, niceness: int) -> None:
         Path(f"/proc/{pid}/autogroup").write_text(str(niceness))
 
 
+class CpuQuota:
+    """A CPU cgroup capping its processes at ``share`` of one core (cgroup v2 ``cpu.max``, or
+    v1's ``cpu.cfs_quota_us``); :attr:`path` is None where this process may not make one (no
+    CPU controller, not root). Processes forked inside it stay inside. Use as a context
+    manager: leaving moves the processes still inside back to the root and removes it."""
+
+    PERIOD_US = 100_000
+
+    def __init__(self, share: float, name: str = f"swerve-bench-{os.getpid()}"):
+        self.share = float(share)
+        self.path = self._make(name)
+
+    def _make(self, name: str) -> Path | None:
+        quota_us = max(1000, round(self.share * self.PERIOD_US))
+        v2 = Path("/sys/fs/cgroup")
+        try:
+            if "cpu" in (v2 / "cgroup.controllers").read_text().split():
+                (v2 / "cgroup.subtree_control").write_text("+cpu")
+                path = v2 / name
+                path.mkdir(exist_ok=True)
+                (path / "cpu.max").write_text(f"{quota_us} {self.PERIOD_US}")
+                return path
+        except OSError:
+            pass
+        v1 = Path("/sys/fs/cgroup/cpu")
+        try:
+            path = v1 / name
+            path.mkdir(exist_ok=True)
+            (path / "cpu.cfs_period_us").write_text(str(self.PERIOD_US))
+            (path / "cpu.cfs_quota_us").write_text(str(quota_us))
+            return path
+        except OSError:
+            return None
+
+    def add(self, pids: list[int]) -> int:
+        """Move ``pids`` (whole processes) into the cgroup; how many went in."""
+        done = 0
+        for pid in pids if self.path is not None else ():
+            try:
+                (self.path / "cgroup.procs").write_text(str(pid))
+                done += 1
+            except OSError:  # ended meanwhile
+                continue
+        return done
+
+    def __enter__(self) -> "CpuQuota":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.path is None:
+            return
+        for pid in (self.path / "cgroup.procs").read_text().split():
+            try:
+                (self.path.parent / "cgroup.procs").write_text(pid)
+            except OSError:
+                continue
+        try:
+            self.path.rmdir()
+        except OSError:
+            pass
+
+
 def browser_missing() -> list[str]:
     """What a browser run lacks: the ``playwright`` module and/or the ``chromium`` program."""
     return missing_modules("playwright") + ([] if shutil.which(CHROMIUM) else ["chromium (apt-get install chromium)"])
@@ -86,9 +155,12 @@ def browser_missing() -> list[str]:
 class HeadlessBrowser:
     """One Chromium; :meth:`show` opens a page (its WebSocket to the console stays open, so the
     console draws for it) and :meth:`hide` closes it (no client: the console has no one to draw
-    for). Use as a context manager."""
+    for). Use as a context manager.
 
-    def __init__(self) -> None:
+    ``quota``: a :class:`CpuQuota` every process of the browser goes into (module docstring).
+    """
+
+    def __init__(self, quota: CpuQuota | None = None) -> None:
         from playwright.sync_api import sync_playwright
 
         before = set(descendants(os.getpid()))  # the cell's services, among others
@@ -99,12 +171,25 @@ class HeadlessBrowser:
             self._playwright.stop()
             raise
         self._page = None
+        self._quota = quota
         # Playwright's driver and the Chromium it launched: what is new below this process.
         self._roots = sorted(set(descendants(os.getpid())) - before)
         self._lower_priority()
 
+    @property
+    def pids(self) -> list[int]:
+        """Playwright's driver, Chromium and its processes, as they are now."""
+        return self._roots + [pid for root in self._roots for pid in descendants(root)]
+
+    def cpu_s(self) -> float:
+        """CPU seconds the browser's processes have used (ended renderers no longer count)."""
+        return sum(process_cpu_s(root) for root in self._roots)
+
     def _lower_priority(self) -> None:
-        lower_priority(self._roots + [pid for root in self._roots for pid in descendants(root)], BROWSER_NICENESS)
+        pids = self.pids
+        lower_priority(pids, BROWSER_NICENESS)
+        if self._quota is not None:
+            self._quota.add(pids)
 
     def __enter__(self) -> "HeadlessBrowser":
         return self

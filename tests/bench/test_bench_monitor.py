@@ -3,6 +3,8 @@
 import sys
 import time
 
+import numpy as np
+
 from services.bench import bench_monitor
 from services.bench.common import HostStallMeter
 
@@ -38,3 +40,16 @@ def test_the_host_stall_meter_records_a_hold_up_of_this_process_in_its_window():
         after_ns = time.time_ns()
     assert any(250.0 <= ms <= 2000.0 for ms in meter.stalls_ms(before_ns, after_ns))
     assert meter.stalls_ms(after_ns + 10**9, after_ns + 2 * 10**9) == []  # outside the window
+
+
+def test_with_against_without_tells_a_shift_from_the_noise():
+    rng = np.random.default_rng(7)
+    without = {"stop_ms": list(40 + 8 * rng.standard_normal(25)), "avoid_start_ms": list(90 + 15 * rng.standard_normal(25))}
+    same = {"stop_ms": list(40 + 8 * rng.standard_normal(25)), "avoid_start_ms": list(90 + 15 * rng.standard_normal(25)) + [None]}
+    later = {"stop_ms": [v + 16 for v in same["stop_ms"]], "avoid_start_ms": same["avoid_start_ms"]}
+    alike = bench_monitor.with_against_without(same, without)
+    assert alike["within_noise"] and alike["stop_ms"]["p"] >= bench_monitor.NOISE_P
+    shifted = bench_monitor.with_against_without(later, without)
+    assert not shifted["within_noise"] and shifted["stop_ms"]["p"] < bench_monitor.NOISE_P
+    assert abs(shifted["stop_ms"]["difference_ms"] - alike["stop_ms"]["difference_ms"] - 16) < 1e-9
+    assert shifted["avoid_start_ms"] == alike["avoid_start_ms"]  # a plan from rest's None is left out
