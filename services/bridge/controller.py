@@ -19,7 +19,10 @@ Safety rules as implemented:
   or a share of it no smaller than the arm's speed share when it gets there (the follower
   then walks the new trajectory that much faster), or smaller by no more than a joint
   velocity step of ``splice_velocity_tolerance_rad_s`` at the hand-over (Changes 36: the
-  follower then takes it at its own speed).
+  follower then takes it at its own speed). One that comes after the moving arm has passed
+  the hand-over point is taken at once where the arm joins it, when that is within
+  ``splice_late_tolerance_rad`` of the arm and the velocity step within the tolerance
+  (Changes 38).
 - The trajectory belongs to ``command_source`` (default the monitor): ``execute`` and
   ``resume`` are refused while its liveliness token is absent, and an executing or paused
   trajectory is stopped the tick its token disappears.
@@ -61,6 +64,12 @@ from .follower import TrajectoryFollower
 
 log = logging.getLogger(__name__)
 
+#: Where a late splice's continuation is searched for the arm: its first this many times the
+#: trajectory time the arm has passed the hand-over point by, plus LATE_SEARCH_MIN_S (the new
+#: trajectory may start slower than the braking arm's path).
+LATE_SEARCH_FACTOR = 4.0
+LATE_SEARCH_MIN_S = 0.05
+
 
 @dataclass(frozen=True)
 class BridgeConfig:
@@ -94,6 +103,13 @@ class BridgeConfig:
         Largest per-joint difference between a spliced trajectory's start velocity and the
         running path's velocity at the hand-over point, scaled by the best share (0.1 rad/s:
         what one 10 ms trajectory step changes at 10 rad/s^2).
+    splice_late_tolerance_rad : float
+        A splice that comes after the moving arm has passed its hand-over point is taken at
+        once where the arm joins the new trajectory, when that point is at most this far from
+        the arm's on every joint, rad, and the velocity step within the tolerance above (0.005:
+        about 2.5 mm at a 0.5 m lever, a sixth of ``tracking_tolerance_m``; a continuation
+        leaves the braking path by about half its acceleration difference times the lateness
+        squared, so this takes plans some 30 ms late; 0: refuse every late splice).
     command_source_max_silence_ms : float
         Longest silence of the command source's heartbeat while a trajectory executes, ms (in
         real time and in control ticks both, node.py; the monitor publishes one every 20-30 ms
@@ -109,6 +125,7 @@ class BridgeConfig:
     tracking_tolerance_m: float = 0.03
     ack_timeout_s: float = 1.0
     splice_velocity_tolerance_rad_s: float = 0.1
+    splice_late_tolerance_rad: float = 0.005
     command_source_max_silence_ms: float = 100.0
 
     def __post_init__(self):
@@ -116,6 +133,8 @@ class BridgeConfig:
         for name in ("ack_timeout_s", "splice_velocity_tolerance_rad_s", "command_source_max_silence_ms", "tracking_tolerance_m"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if not self.splice_late_tolerance_rad >= 0.0:
+            raise ValueError(f"splice_late_tolerance_rad: expected >= 0, got {self.splice_late_tolerance_rad}")
         self.validation_limits()  # the other fields are checked where they are used
         self.follower_config(0.008)
 
@@ -286,9 +305,40 @@ class BridgeController:
         running = self.follower.trajectory_id
         if running != command.splice_from:
             raise ValueError(f"cannot splice onto {command.splice_from!r}: the arm follows {running!r} in mode {self.follower.mode}")
-        rate_there = self.follower.check_splice_point(command.splice_at_s)
+        late = self.follower.has_passed(command.splice_at_s)
+        rate_there = None if late else self.follower.check_splice_point(command.splice_at_s)
         q_at, velocity_at, _ = self.follower.path.at(command.splice_at_s)
         trajectory = validate_trajectory(command.trajectory, self.model, q_at, self._limits)
+        if late:
+            self._splice_late(command, trajectory)
+        else:
+            self._splice_ahead(command, trajectory, rate_there, velocity_at)
+        if command.speed_factor is not None:
+            self.follower.set_speed_factor(command.speed_factor)
+
+    def _splice_late(self, command: schemas.Command, trajectory) -> None:
+        """The arm has passed the hand-over point but still moves: take the continuation at once
+        where the arm joins it, if it is that close in position and velocity (Changes 38)."""
+        path = Path(trajectory.times_s, trajectory.positions_rad, self.model.limits)
+        passed_s = self.follower.trajectory_time_s - command.splice_at_s
+        s_new, rate, offset_rad, step_rad_s = self.follower.late_hand_over(path, LATE_SEARCH_FACTOR * passed_s + LATE_SEARCH_MIN_S)
+        where = (f"cannot splice at {command.splice_at_s:.3f} s: the arm is at {self.follower.trajectory_time_s:.3f} s "
+                 f"of {self.follower.trajectory_id!r}, past it, and")
+        j = int(np.argmax(offset_rad))
+        tolerance = self.config.splice_late_tolerance_rad
+        if offset_rad[j] > tolerance:
+            raise ValueError(f"{where} {offset_rad[j]:.4f} rad from the new trajectory's nearest point at "
+                             f"{self.model.joint_names[j]} (tolerance {tolerance} rad)")
+        j = int(np.argmax(step_rad_s))
+        tolerance = self.config.splice_velocity_tolerance_rad_s
+        if step_rad_s[j] > tolerance:
+            raise ValueError(f"{where} {self.model.joint_names[j]} would change speed by {step_rad_s[j]:.3f} rad/s "
+                             f"joining the new trajectory at {s_new:.3f} s (tolerance {tolerance} rad/s)")
+        self.follower.hand_over_now(trajectory, path, s_new, rate)
+        log.info("late splice: %r joined at %.3f s of %r, %.3f s past the hand-over point (%.4f rad off)",
+                 trajectory.id, s_new, command.splice_from, passed_s, float(offset_rad.max()))
+
+    def _splice_ahead(self, command: schemas.Command, trajectory, rate_there: float, velocity_at: np.ndarray) -> None:
         speed_share, rate_excess = 1.0, 0.0
         if len(trajectory.times_s) > 1:
             # The new trajectory may start slower along the same direction (its timing slowed
@@ -319,8 +369,6 @@ class BridgeController:
                         f"at the hand-over (tolerance {tolerance} rad/s)")
                 rate_excess = rate_there - speed_share
         self.follower.splice(trajectory, command.splice_at_s, speed_share, rate_excess)
-        if command.speed_factor is not None:
-            self.follower.set_speed_factor(command.speed_factor)
 
     def command_source_problem(self) -> str:
         """Why commands from the command source would be refused now ("" when it is alive and

@@ -28,7 +28,10 @@ when the running one reaches a given trajectory time, keeping the rate and its a
 the new trajectory starts at that point with the running path's velocity there, so the path's
 velocity carries on, the filter keeps the setpoints' acceleration continuous, and the rate
 then ramps to 1 as on resume. :func:`services.common.motion.coast` predicts where the follower
-will be, for whoever plans such a continuation.
+will be, for whoever plans such a continuation. A continuation that comes after the arm has
+passed its hand-over point may still be taken at once where the arm joins it
+(:meth:`TrajectoryFollower.late_hand_over`, :meth:`TrajectoryFollower.hand_over_now`), when the
+bridge finds it close enough (services/bridge/controller.py).
 
 Modes are the contract's JointState modes: ``idle`` (nothing to follow, or the trajectory has
 finished), ``executing``, ``paused`` (stopped on command mid-trajectory, resumable), ``stopped``
@@ -48,6 +51,9 @@ from services.common.trajectory_validation import ValidatedTrajectory
 log = logging.getLogger(__name__)
 
 _ACTIVE_MODES = ("executing", "paused", "stopped")
+#: Step of the search for where a late continuation joins the arm (:meth:`TrajectoryFollower.late_hand_over`),
+#: s of trajectory time: at the paths' joint speeds of about 1 rad/s, within half a mrad of the nearest point.
+LATE_STEP_S = 0.001
 
 
 class TrajectoryFollower:
@@ -218,6 +224,51 @@ class TrajectoryFollower:
             s, rate, accel = self._walker.step(self._path, s, rate, accel, self._target_rate)
         return rate
 
+    def has_passed(self, at_s: float) -> bool:
+        """The arm still moves along its trajectory and has passed trajectory time ``at_s`` (a
+        hand-over point there comes too late: :meth:`late_hand_over`)."""
+        return self._mode in _ACTIVE_MODES and self._rate > 0.0 and self._s >= at_s
+
+    def late_hand_over(self, path: Path, search_s: float) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """Where the moving arm would join ``path`` now: a continuation planned from a point of
+        its own path that it has already passed (the plan came late).
+
+        The point of ``path``'s first ``search_s`` (trajectory time) nearest to the arm's point on
+        its own path (sampled every ``LATE_STEP_S``), and the rate there that carries the arm's
+        velocity on best (its projection onto the new path's direction, within [0, 1]).
+
+        Returns
+        -------
+        s_new : float
+            s, where on ``path``.
+        rate : float
+            The rate to walk ``path`` at from there.
+        offset_rad : (6,) rad
+            Per joint, the new path's point against the arm's.
+        velocity_step_rad_s : (6,) rad/s
+            Per joint, the new path's velocity at that rate against the arm's.
+        """
+        q_arm, dq_ds, _ = self._path.at(self._s)
+        velocity_arm = dq_ds * self._rate
+        grid = np.arange(0.0, min(search_s, path.duration_s) + 1e-12, LATE_STEP_S)
+        points = path.positions_at(grid)
+        best = int(np.argmin(np.abs(points - q_arm).max(axis=1)))
+        _, dq_new, _ = path.at(grid[best])
+        speed_sq = float(dq_new @ dq_new)
+        rate = float(np.clip(velocity_arm @ dq_new / speed_sq, 0.0, 1.0)) if speed_sq > 1e-12 else 0.0
+        return float(grid[best]), rate, np.abs(points[best] - q_arm), np.abs(dq_new * rate - velocity_arm)
+
+    def hand_over_now(self, trajectory: ValidatedTrajectory, path: Path, s_new: float, rate: float) -> None:
+        """Take ``trajectory`` (its ``path``) at ``s_new`` and ``rate`` now (:meth:`late_hand_over`
+        says where): the filter carries the setpoints' position, velocity and acceleration on
+        from the arm's, and the rate ramps to the speed factor as on resume."""
+        if not isinstance(trajectory, ValidatedTrajectory):
+            raise ValueError(f"the follower executes only validated trajectories, got {type(trajectory).__name__}")
+        if not self.moving:
+            raise ValueError(f"cannot splice in mode {self._mode} at rest: send a plain execute")
+        ratio = rate / self._rate if self._rate > 0.0 else 0.0
+        self._take_over(trajectory, path, s_new, rate, self._rate_accel * ratio)
+
     def stop(self, reason: str = "") -> None:
         """Pause: decelerate along the path and hold; ``resume`` continues. No-op unless executing.
         Cancels a pending splice."""
@@ -322,13 +373,15 @@ class TrajectoryFollower:
     def _hand_over(self, s: float) -> None:
         """Switch to the spliced trajectory; the time past the hand-over point carries over."""
         trajectory, path, at_s, speed_share = self._splice
-        self._splice = None
-        self._trajectory, self._path = trajectory, path
         # The new trajectory starts at speed_share of the old path's speed: walk it that much
         # faster, at most at its own speed (the arm gets there at most rate_excess faster).
-        self._rate = min(self._rate / speed_share, 1.0)
-        self._rate_accel /= speed_share
-        self._s = min((s - at_s) / speed_share, trajectory.duration_s)
+        self._take_over(trajectory, path, min((s - at_s) / speed_share, trajectory.duration_s),
+                        min(self._rate / speed_share, 1.0), self._rate_accel / speed_share)
+
+    def _take_over(self, trajectory: ValidatedTrajectory, path: Path, s: float, rate: float, rate_accel: float) -> None:
+        self._splice = None
+        self._trajectory, self._path = trajectory, path
+        self._s, self._rate, self._rate_accel = s, rate, rate_accel
         self._mode = "executing"
         self._target_rate = self._speed_factor
         self.reason = ""

@@ -212,16 +212,20 @@ class Path:
         c3, c2, c1, c0 = self._coeffs[:, k]
         return ((c3 * t + c2) * t + c1) * t + c0, (3 * c3 * t + 2 * c2) * t + c1, 6 * c3 * t + 2 * c2
 
+    def positions_at(self, s: np.ndarray) -> np.ndarray:
+        """(M, 6) rad, the path's positions at the (M,) trajectory times ``s`` (clamped to the path)."""
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self.duration_s)
+        k = np.clip(np.searchsorted(self._knots, s, side="right") - 1, 0, len(self._knots) - 2)
+        t = (s - self._knots[k])[:, None]
+        c3, c2, c1, c0 = (self._coeffs[i, k] for i in range(4))
+        return ((c3 * t + c2) * t + c1) * t + c0
+
     def distance_rad(self, q_rad: np.ndarray, s: float, window_s: float, samples: int = 17) -> np.ndarray:
         """(6,) rad, per joint, how far ``q_rad`` is from the path point nearest to it (largest
         joint difference) among ``samples`` points of ``[s - window_s, s + window_s]``: the
         distance from the path near ``s``, whether the arm lags or leads along it."""
-        near = np.clip(s + np.linspace(-window_s, window_s, samples), 0.0, self.duration_s)
-        k = np.clip(np.searchsorted(self._knots, near, side="right") - 1, 0, len(self._knots) - 2)
-        t = (near - self._knots[k])[:, None]
-        c3, c2, c1, c0 = (self._coeffs[i, k] for i in range(4))
+        points = self.positions_at(s + np.linspace(-window_s, window_s, samples))
         q_rad = np.asarray(q_rad, dtype=float)
-        points = ((c3 * t + c2) * t + c1) * t + c0
         best = int(np.argmin(np.abs(points - q_rad).max(axis=1)))
         # Between the samples: the nearest point of the chords next to the nearest sample.
         candidates = [points[best]]

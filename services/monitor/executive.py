@@ -15,9 +15,10 @@ Decisions (ARCHITECTURE.md §4, issue 7):
   leaves the path further along the predicted stop (as far as the plan round trips seen need,
   with the path's velocity there), re-check it against the newest obstacles and splice it in
   (the bridge hands over when the arm gets there, SCHEMAS.md Changes 12). The predictions
-  are the bridge's own motion model (services/common/motion.py). A plan that comes too late
-  for its hand-over point, or that the bridge refuses (once), is asked for again from further
-  along the braking path while the arm still moves. When that cannot work (the arm is nearly at rest, the collision comes
+  are the bridge's own motion model (services/common/motion.py). A plan that comes after the
+  arm has passed its hand-over point is still sent while the arm moves: the bridge joins it at
+  once where the arm is when that is close (SCHEMAS.md Changes 38). One the bridge refuses
+  (once) is asked for again from further along the braking path while the arm still moves. When that cannot work (the arm is nearly at rest, the collision comes
   before the hand-over point, the plan fails) it replans at rest from the measured pose
   instead. Either way the
   answer is re-checked and executed (``avoiding``); obstacles that keep moving trigger further
@@ -1086,10 +1087,12 @@ class Executive:
         return self._path_cache[1]
 
     def _can_still_splice(self, splice: Splice, js: schemas.JointState | None) -> bool:
-        """The arm is still on the spliced-from trajectory, moving, short of the hand-over."""
+        """The arm is still on the spliced-from trajectory and moving: the bridge hands over at
+        the splice point, or, when the arm has passed it, at once where the arm joins the
+        continuation if that is close enough (SCHEMAS.md, Changes 38), and refuses otherwise
+        (then :meth:`on_command_ack` asks again from further along)."""
         return (js is not None and js.trajectory_id == splice.trajectory.id and js.mode in ("executing", "paused")
-                and js.trajectory_time_s is not None and js.trajectory_time_s < splice.at_s
-                and bool(js.trajectory_rate))
+                and js.trajectory_time_s is not None and bool(js.trajectory_rate))
 
     def _settle_stopped_splice(self, inputs: Inputs, run: Run, js: schemas.JointState) -> None:
         """A stop went out with a splice pending: the arm on the continuation means the bridge

@@ -490,7 +490,6 @@ def test_a_splice_the_braking_arm_reaches_faster_than_it_starts_is_taken_within_
     # (the shared validation passes it), but a velocity jump at the hand-over.
     (lambda c: c.trajectory.positions.__setitem__(slice(None), c.trajectory.positions + 0.12 * c.trajectory.times[:, None]),
      "rad/s × 1.00 (tolerance 0.1 rad/s)"),
-    (lambda c: setattr(c, "splice_at_s", 0.1), "the arm is at"),
 ])
 def test_a_refused_splice_pauses_the_arm_resumably(mutate, message):
     cell = Cell()
@@ -506,6 +505,51 @@ def test_a_refused_splice_pauses_the_arm_resumably(mutate, message):
     assert cell.tick(command("resume")).ok
     cell.run_until(lambda s: s.mode == "idle")
     np.testing.assert_allclose(cell.run(1).position, trajectory.positions[-1], atol=1e-9)
+
+
+@pytest.mark.parametrize("passed_s, accepted", [(0.02, True), (0.3, False)])
+def test_a_splice_the_braking_arm_has_passed_is_joined_at_once_when_it_is_close(passed_s, accepted):
+    """The continuation comes after the arm passed its hand-over point (SCHEMAS Changes 38):
+    a little late, the arm joins it at once at its nearest point (executing, within the
+    limits, finished at its end); far past, its nearest point is too far from the arm: refused,
+    saying how far, and the arm pauses resumably on its trajectory."""
+    cell = Cell()
+    trajectory = ramp()
+    cell.tick(execute(trajectory))
+    cell.run(100)
+    assert cell.tick(command("stop")).ok
+    cell.run(2)
+    braking = cell.states[-1]
+    assert braking.mode == "paused" and braking.trajectory_rate > 0.0
+    command_sent = spliced(cell, trajectory, braking.trajectory_time_s - passed_s)
+    ack = cell.tick(command_sent)
+    if not accepted:
+        assert not ack.ok and "past it" in ack.error and "rad from the new trajectory's nearest point" in ack.error, ack.error
+        assert "(tolerance 0.005 rad)" in ack.error
+        rest = cell.run_until(lambda s: np.all(s.velocity == 0.0), max_ticks=200)
+        assert rest.mode == "paused" and rest.trajectory_id == "ramp"
+        assert cell.tick(command("resume")).ok
+        cell.run_until(lambda s: s.mode == "idle")
+        np.testing.assert_allclose(cell.run(1).position, trajectory.positions[-1], atol=1e-9)
+        return
+    assert ack.ok, ack.error
+    joined = cell.states[-1]
+    assert joined.trajectory_id == "avoid" and joined.mode == "executing"
+    assert 0.5 * passed_s < joined.trajectory_time_s < 2 * passed_s  # about as far along as the arm had come past
+    cell.run_until(lambda s: s.mode == "idle")
+    np.testing.assert_allclose(cell.run(1).position, command_sent.trajectory.positions[-1], atol=1e-9)
+    assert max(limit_ratios(cell.positions(), 0.008, MODEL.limits).values()) <= 1.0 + 1e-6
+
+
+def test_a_bridge_that_joins_no_late_splice_refuses_one_just_past():
+    cell = Cell(BridgeConfig(stop_decel_rad_s2=4.0, splice_late_tolerance_rad=0.0))
+    trajectory = ramp()
+    cell.tick(execute(trajectory))
+    cell.run(100)
+    assert cell.tick(command("stop")).ok
+    ack = cell.tick(spliced(cell, trajectory, cell.states[-1].trajectory_time_s - 0.001))
+    assert not ack.ok and "past it" in ack.error and "(tolerance 0.0 rad)" in ack.error, ack.error
+    assert cell.states[-1].mode == "paused" and cell.states[-1].trajectory_id == "ramp"
 
 
 def test_a_splice_at_rest_is_refused_and_moves_nothing():

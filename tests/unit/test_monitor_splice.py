@@ -42,16 +42,17 @@ def world():
 class BridgeCell:
     """The executive in front of a real bridge controller; the clock advances by ticks."""
 
-    def __init__(self, world, **config):
+    def __init__(self, world, bridge_config: BridgeConfig = BRIDGE, **config):
         self.model, collision_model, self.demo, self.tcp = world
         self.clock = SimulatedClock(float("inf"), start_ns=10**18)
         robot = FakeUrRobot(self.clock, initial_q_rad=self.demo.positions[0])
         arm = UrRtdeArm(UrRtdeConfig(host="fake-ur", retry_delay_s=0.0), modules=(robot.rtde_control, robot.rtde_receive),
                         sleep=lambda s: None)
         arm.connect()
-        self.bridge = BridgeController(arm, self.model, BRIDGE, source_alive=lambda s: True, source_heartbeat_age_ns=lambda: 0)
+        self.bridge = BridgeController(arm, self.model, bridge_config, source_alive=lambda s: True,
+                                       source_heartbeat_age_ns=lambda: 0)
         self.ex = Executive(MonitorConfig(**config), self.model, collision_model,
-                            BRIDGE.follower_config(arm.control_period_s))
+                            bridge_config.follower_config(arm.control_period_s))
         self.states: list[schemas.JointState] = []
         self.sent: list[schemas.Command] = []
         self.plan_requests: list[schemas.PlanRequest] = []
@@ -77,10 +78,10 @@ class BridgeCell:
             elif isinstance(action, PlanQuery):
                 self.plan_requests.append(action.request)
 
-    def frame(self, state_age_ns: int | None = None) -> None:
+    def frame(self, state_age_ns: int | None = None, ticks: int = FRAME_TICKS) -> None:
         """A few control ticks, then one obstacle frame into the executive (``state_age_ns``:
         the newest state arrived that long ago, not at its stamp)."""
-        for _ in range(FRAME_TICKS):
+        for _ in range(ticks):
             self.tick()
         self.frame_seq += 1
         now = self.clock.now_ns()
@@ -201,8 +202,43 @@ def test_a_tool_collision_is_answered_by_a_spliced_continuation_without_coming_t
     np.testing.assert_allclose(cell.states[-1].position, positions[-1], atol=1e-4)
 
 
-def test_a_plan_too_late_for_its_hand_over_is_asked_again_further_along_the_stop_and_spliced(world):
+def test_a_plan_a_little_late_for_its_hand_over_is_joined_at_once_where_the_arm_is(world):
+    """The arm has passed the hand-over point, still braking, when the continuation comes: the
+    monitor sends it anyway and the bridge hands over at once at the continuation's point
+    nearest the arm (SCHEMAS Changes 38): spliced, never at rest, within the limits."""
     cell = BridgeCell(world, first_plan_round_trip_s=0.02)
+    place_box_ahead(cell)
+    cell.run_until_triggered()
+    (first,) = cell.plan_requests
+    first_at_s = cell.ex._splice.at_s
+    while cell.states[-1].trajectory_time_s <= first_at_s + 0.01:  # the planner is slow: the arm passes it
+        cell.tick()
+    passed = cell.states[-1]
+    assert passed.mode == "paused" and passed.trajectory_rate > 0.0
+    cell.obstacles = []  # (so that the stand-in's answer passes the re-check)
+    cell.answer(first)
+    splice = cell.sent[-1]
+    assert splice.splice_at_s == first_at_s and len(cell.plan_requests) == 1 and cell.ex.stats.splices == 1
+    joined = cell.states[-1]  # the tick that carried the command
+    assert joined.trajectory_id == "demo~avoid1" and joined.mode == "executing"
+    # Joined about as far along the continuation as the arm had come past the hand-over point.
+    past_s = passed.trajectory_time_s - first_at_s
+    assert 0.5 * past_s < joined.trajectory_time_s < 2 * past_s + 0.02
+    states_before = len(cell.states)
+    for _ in range(100):
+        cell.tick()
+    # The braking at the hand-over turns into the ramp up without waiting: jerk-limited, the
+    # low rate of a late join may touch 0 for a tick or two on the way, never more.
+    rates = [s.trajectory_rate for s in cell.states[states_before - 1:]]
+    assert sum(rate == 0.0 for rate in rates) <= 2 and rates[30] > joined.trajectory_rate
+    q = np.array([s.position for s in cell.states[states_before - 40:]])
+    assert max(limit_ratios(q, 0.008, cell.model.limits).values()) <= 1.0 + 1e-6
+
+
+def test_a_plan_too_late_for_its_hand_over_is_asked_again_further_along_the_stop_and_spliced(world):
+    """A late continuation the bridge will not join (here: it takes none, ``splice_late_tolerance_rad``
+    0) is refused, and the monitor asks again from further along the stop."""
+    cell = BridgeCell(world, bridge_config=BridgeConfig(splice_late_tolerance_rad=0.0), first_plan_round_trip_s=0.02)
     place_box_ahead(cell)
     cell.run_until_triggered()
     (first,) = cell.plan_requests
@@ -212,8 +248,14 @@ def test_a_plan_too_late_for_its_hand_over_is_asked_again_further_along_the_stop
     assert cell.states[-1].mode == "paused" and cell.states[-1].trajectory_rate > 0.0
     cell.obstacles = []  # (so that the stand-in's answers pass the re-check)
     cell.answer(first)
+    refusal = cell.sent[-1]
+    assert refusal.splice_at_s == first_at_s
+    place_box_ahead(cell)  # still in the way
+    cell.frame(ticks=1)  # the next state
+    cell.obstacles = []
     assert len(cell.plan_requests) == 2 and cell.ex.state == "replanning", cell.ex.stats.events
-    assert any("plan came too late to splice" in text and "ask again from" in text for _, _, text in cell.ex.stats.events)
+    assert any("bridge refused execute: cannot splice" in text and "past it" in text for _, _, text in cell.ex.stats.events)
+    assert any("ask again from" in text for _, _, text in cell.ex.stats.events)
     second_at_s = cell.ex._splice.at_s
     assert second_at_s > cell.states[-1].trajectory_time_s > first_at_s
     # Asked for where the motion model says the braking arm will be: on the path, at its velocity.
