@@ -37,16 +37,21 @@ PAGE_READY_S = 90.0
 BROWSER_NICENESS = 19
 
 
+def parent(pid: int) -> int | None:
+    """The parent process id of ``pid`` (None when it has ended)."""
+    try:
+        # "pid (comm) state ppid ...": comm may hold spaces and parentheses
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def descendants(pid: int) -> list[int]:
     """The process ids below ``pid`` (Linux /proc; processes that end meanwhile are skipped)."""
     children: dict[int, list[int]] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            # "pid (comm) state ppid ...": comm may hold spaces and parentheses
-            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        children.setdefault(ppid, []).append(int(stat.parent.name))
+        if (ppid := parent(int(stat.parent.name))) is not None:
+            children.setdefault(ppid, []).append(int(stat.parent.name))
     found, todo = [], [pid]
     while todo:
         for child in children.get(todo.pop(), []):
@@ -174,16 +179,17 @@ class HeadlessBrowser:
         self._quota = quota
         # Playwright's driver and the Chromium it launched: what is new below this process.
         self._roots = sorted(set(descendants(os.getpid())) - before)
+        self._top = [pid for pid in self._roots if parent(pid) not in self._roots]  # the rest is below these
         self._lower_priority()
 
     @property
     def pids(self) -> list[int]:
         """Playwright's driver, Chromium and its processes, as they are now."""
-        return self._roots + [pid for root in self._roots for pid in descendants(root)]
+        return sorted({pid for top in self._top for pid in [top, *descendants(top)]})
 
     def cpu_s(self) -> float:
         """CPU seconds the browser's processes have used (ended renderers no longer count)."""
-        return sum(process_cpu_s(root) for root in self._roots)
+        return sum(process_cpu_s(top) for top in self._top)  # each with the processes below it
 
     def _lower_priority(self) -> None:
         pids = self.pids

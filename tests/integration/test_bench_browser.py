@@ -83,7 +83,13 @@ def test_the_capped_browser_and_its_page_run_in_the_quota_and_the_cell_does_not(
                 assert len(chromium) >= 2
                 assert {cgroup_of(pid).rsplit("/", 1)[-1] for pid in chromium} == {quota.path.name}
                 assert cgroup_of(service.pid) == cgroup_of(os.getpid()) != cgroup_of(chromium[0])
-                assert browser.cpu_s() > 0.0
+                # A page spinning in a worker takes what the cap gives, counted once per process.
+                browser._page.evaluate("window.spin = new Worker(URL.createObjectURL(new Blob(['while (true) {}'])))")
+                time.sleep(0.5)
+                cpu0, t0 = browser.cpu_s(), time.monotonic()
+                time.sleep(2.0)
+                share = (browser.cpu_s() - cpu0) / (time.monotonic() - t0)
+                assert 0.05 < share <= 0.5 * 1.3, share
     finally:
         service.kill()
         service.wait()
