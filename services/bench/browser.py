@@ -178,8 +178,8 @@ class HeadlessBrowser:
         self._page = None
         self._quota = quota
         # Playwright's driver and the Chromium it launched: what is new below this process.
-        self._roots = sorted(set(descendants(os.getpid())) - before)
-        self._top = [pid for pid in self._roots if parent(pid) not in self._roots]  # the rest is below these
+        started = set(descendants(os.getpid())) - before
+        self._top = sorted(pid for pid in started if parent(pid) not in started)  # the rest is below these
         self._lower_priority()
 
     @property

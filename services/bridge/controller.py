@@ -309,17 +309,17 @@ class BridgeController:
         rate_there = None if late else self.follower.check_splice_point(command.splice_at_s)
         q_at, velocity_at, _ = self.follower.path.at(command.splice_at_s)
         trajectory = validate_trajectory(command.trajectory, self.model, q_at, self._limits)
+        path = Path(trajectory.times_s, trajectory.positions_rad, self.model.limits)  # one spline per splice: in the tick
         if late:
-            self._splice_late(command, trajectory)
+            self._splice_late(command, trajectory, path)
         else:
-            self._splice_ahead(command, trajectory, rate_there, velocity_at)
+            self._splice_ahead(command, trajectory, path, rate_there, velocity_at)
         if command.speed_factor is not None:
             self.follower.set_speed_factor(command.speed_factor)
 
-    def _splice_late(self, command: schemas.Command, trajectory) -> None:
+    def _splice_late(self, command: schemas.Command, trajectory, path: Path) -> None:
         """The arm has passed the hand-over point but still moves: take the continuation at once
         where the arm joins it, if it is that close in position and velocity (Changes 38)."""
-        path = Path(trajectory.times_s, trajectory.positions_rad, self.model.limits)
         passed_s = self.follower.trajectory_time_s - command.splice_at_s
         s_new, rate, offset_rad, step_rad_s = self.follower.late_hand_over(path, LATE_SEARCH_FACTOR * passed_s + LATE_SEARCH_MIN_S)
         where = (f"cannot splice at {command.splice_at_s:.3f} s: the arm is at {self.follower.trajectory_time_s:.3f} s "
@@ -338,12 +338,13 @@ class BridgeController:
         log.info("late splice: %r joined at %.3f s of %r, %.3f s past the hand-over point (%.4f rad off)",
                  trajectory.id, s_new, command.splice_from, passed_s, float(offset_rad.max()))
 
-    def _splice_ahead(self, command: schemas.Command, trajectory, rate_there: float, velocity_at: np.ndarray) -> None:
+    def _splice_ahead(self, command: schemas.Command, trajectory, path: Path, rate_there: float,
+                      velocity_at: np.ndarray) -> None:
         speed_share, rate_excess = 1.0, 0.0
         if len(trajectory.times_s) > 1:
             # The new trajectory may start slower along the same direction (its timing slowed
             # near the start): the follower then walks it faster by the same share.
-            first_velocity = Path(trajectory.times_s, trajectory.positions_rad, self.model.limits).at(0.0)[1]
+            first_velocity = path.at(0.0)[1]
             path_speed_sq = float(velocity_at @ velocity_at)
             if path_speed_sq > 1e-12:
                 speed_share = float(np.clip(first_velocity @ velocity_at / path_speed_sq, 1e-3, 1.0))
@@ -368,7 +369,7 @@ class BridgeController:
                         f"{self.model.joint_names[int(np.argmax(step))]} would change speed by {step.max():.3f} rad/s "
                         f"at the hand-over (tolerance {tolerance} rad/s)")
                 rate_excess = rate_there - speed_share
-        self.follower.splice(trajectory, command.splice_at_s, speed_share, rate_excess)
+        self.follower.splice(trajectory, command.splice_at_s, speed_share, rate_excess, path)
 
     def command_source_problem(self) -> str:
         """Why commands from the command source would be refused now ("" when it is alive and

@@ -182,9 +182,10 @@ class TrajectoryFollower:
         self.reason = ""
 
     def splice(self, trajectory: ValidatedTrajectory, at_s: float, speed_share: float = 1.0,
-               rate_excess: float = 0.0) -> None:
+               rate_excess: float = 0.0, path: Path | None = None) -> None:
         """Hand over to ``trajectory`` when the running one reaches trajectory time ``at_s``.
 
+        ``path``: ``trajectory``'s :class:`Path` when the caller has built it already.
         The caller has checked that ``trajectory`` starts at the running path's point at
         ``at_s`` with ``speed_share`` (0, 1] of the path's velocity there (see the module
         docstring); the hand-over divides the rate by it, so the joint velocity carries on,
@@ -206,7 +207,9 @@ class TrajectoryFollower:
         if rate_there > speed_share + rate_excess + 1e-9:
             raise ValueError(f"cannot splice at {at_s:.3f} s: the arm gets there at {rate_there:.2f} of the path's speed, "
                              f"the new trajectory starts at {speed_share:.2f} of it")
-        self._splice = (trajectory, Path(trajectory.times_s, trajectory.positions_rad, self._limits), float(at_s), float(speed_share))
+        if path is None:
+            path = Path(trajectory.times_s, trajectory.positions_rad, self._limits)
+        self._splice = (trajectory, path, float(at_s), float(speed_share))
 
     def check_splice_point(self, at_s: float) -> float:
         """The rate at which the arm, moving along its trajectory, will reach ``at_s``; raise

@@ -1092,7 +1092,7 @@ class Executive:
         continuation if that is close enough (SCHEMAS.md, Changes 38), and refuses otherwise
         (then :meth:`on_command_ack` asks again from further along)."""
         return (js is not None and js.trajectory_id == splice.trajectory.id and js.mode in ("executing", "paused")
-                and js.trajectory_time_s is not None and bool(js.trajectory_rate))
+                and bool(js.trajectory_rate))
 
     def _settle_stopped_splice(self, inputs: Inputs, run: Run, js: schemas.JointState) -> None:
         """A stop went out with a splice pending: the arm on the continuation means the bridge
